@@ -1,1 +1,14 @@
+"""mg_env: multi-hand, language-guided robot grasping on SAPIEN.
 
+Importing mg_env registers the gymnasium ids (cheap: no mesh or physics work happens here).
+"""
+from .grasp import Grasp
+from .hands import HANDS, HandSpec, get_hand, register_hand
+from .physics import PhysicsConfig
+from .envs import MultiGraspEnv, env_id, register_envs
+
+register_envs()
+
+__all__ = ["Grasp", "HANDS", "HandSpec", "MultiGraspEnv", "PhysicsConfig", "env_id", "get_hand",
+           "register_envs", "register_hand"]
+__version__ = "0.1.0"

@@ -1,0 +1,108 @@
+"""The `Grasp`: the one action of every mg_env env, and the one record of every dataset row.
+
+A grasp is a hand name, the wrist pose in the OBJECT frame (position in metres, rotation as an
+axis-angle vector in radians) and the joint values in the hand's canonical order
+(`HandSpec.joint_names`). As a vector: [x, y, z, rx, ry, rz, q_1 .. q_n], length 6 + n_joints
+(Allegro 22, Shadow 28, Panda 7).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .hands import HandSpec, get_hand
+
+# Where a wrist may be, relative to the object centre. Generous for 3-30 cm objects.
+POSITION_LIMIT = 0.5  # m, per axis
+
+
+@dataclass
+class Grasp:
+    hand: str
+    position: np.ndarray  # (3,) m, object frame
+    rotation: np.ndarray  # (3,) axis-angle, rad, object frame
+    joints: np.ndarray  # (n_joints,) canonical order
+
+    def __post_init__(self) -> None:
+        self.hand = get_hand(self.hand).name
+        self.position = np.asarray(self.position, dtype=np.float64).reshape(-1)
+        self.rotation = np.asarray(self.rotation, dtype=np.float64).reshape(-1)
+        self.joints = np.asarray(self.joints, dtype=np.float64).reshape(-1)
+
+    @property
+    def spec(self) -> HandSpec:
+        return get_hand(self.hand)
+
+    # --- vectors ---------------------------------------------------------------------------
+    def to_vector(self) -> np.ndarray:
+        return np.concatenate([self.position, self.rotation, self.joints]).astype(np.float32)
+
+    @classmethod
+    def from_vector(cls, hand: str | HandSpec, v) -> "Grasp":
+        spec = get_hand(hand)
+        v = np.asarray(v, dtype=np.float64)
+        if v.ndim != 1 or v.shape[0] != spec.grasp_dim:
+            raise ValueError(
+                f"grasp vector for hand {spec.name!r} must have length {spec.grasp_dim} "
+                f"(6 wrist + {spec.n_joints} joints), got shape {tuple(v.shape)}"
+            )
+        return cls(spec.name, v[:3], v[3:6], v[6:])
+
+    # --- matrices --------------------------------------------------------------------------
+    def to_matrix(self) -> np.ndarray:
+        """4x4 wrist pose in the object frame."""
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(self.rotation).as_matrix()
+        T[:3, 3] = self.position
+        return T
+
+    @classmethod
+    def from_matrix(cls, hand: str | HandSpec, T, joints) -> "Grasp":
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"wrist pose matrix must be 4x4, got shape {T.shape}")
+        return cls(get_hand(hand).name, T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec(), joints)
+
+    # --- checking --------------------------------------------------------------------------
+    def validated(self, strict: bool = False) -> tuple["Grasp", list[str]]:
+        """A checked copy, with joints clipped to their limits, and the names of clipped joints.
+
+        Raises ValueError naming the field and the allowed range for anything that must not
+        reach the physics engine: wrong lengths, NaN / inf, a wrist beyond +-POSITION_LIMIT, and
+        (with `strict=True`) joints outside their limits.
+        """
+        spec = self.spec
+        for name, arr, n in (("position", self.position, 3), ("rotation", self.rotation, 3),
+                             ("joints", self.joints, spec.n_joints)):
+            if arr.shape != (n,):
+                raise ValueError(f"grasp.{name} for hand {spec.name!r} must have {n} values, got {arr.shape[0]}")
+            if not np.all(np.isfinite(arr)):
+                bad = [i for i in range(n) if not np.isfinite(arr[i])]
+                raise ValueError(f"grasp.{name} has non-finite values (NaN/inf) at indices {bad}; all must be finite")
+        if np.any(np.abs(self.position) > POSITION_LIMIT):
+            raise ValueError(
+                f"grasp.position {np.round(self.position, 4).tolist()} is outside the allowed range "
+                f"[-{POSITION_LIMIT}, {POSITION_LIMIT}] m per axis (object frame)"
+            )
+        lo, hi = spec.joint_limits[:, 0], spec.joint_limits[:, 1]
+        outside = [i for i in range(spec.n_joints) if not lo[i] - 1e-9 <= self.joints[i] <= hi[i] + 1e-9]
+        if outside and strict:
+            i = outside[0]
+            raise ValueError(
+                f"grasp.joints[{i}] ({spec.joint_names[i]}) = {self.joints[i]:.4f} is outside its limits "
+                f"[{lo[i]:.4f}, {hi[i]:.4f}]" + (f" (and {len(outside) - 1} more)" if len(outside) > 1 else "")
+            )
+        clipped = Grasp(spec.name, self.position.copy(), self.rotation.copy(), np.clip(self.joints, lo, hi))
+        return clipped, [spec.joint_names[i] for i in outside]
+
+
+def as_grasp(action, hand: str | HandSpec) -> Grasp:
+    """Accept a `Grasp` or a vector for `hand`; reject a grasp for another hand."""
+    spec = get_hand(hand)
+    if isinstance(action, Grasp):
+        if action.hand != spec.name:
+            raise ValueError(f"grasp.hand is {action.hand!r} but this env's hand is {spec.name!r}")
+        return action
+    return Grasp.from_vector(spec, action)
