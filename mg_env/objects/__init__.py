@@ -1,27 +1,137 @@
-"""Object library: `load_asset(object_id)` and `list_objects(...)`."""
+"""Object library: `load_asset(object_id)`, `list_objects(...)`, `list_categories()`, `split_of(id)`.
+
+Three sources, all with the same `Asset` treatment:
+* primitives (primitives.py): cube_4cm, cube_6cm, cylinder_6x12cm, sphere_6cm (all in "train");
+* procedural categories (categories.py): `<category>_<NNN>`, e.g. `mug_003`, generated on first load;
+* the user library (library.py): meshes imported with `python -m dataset_tools.import_mesh`.
+
+Importing this package builds no mesh; `list_objects()` only formats ids and reads the small
+meta.json files of the user library.
+"""
 from __future__ import annotations
 
+import hashlib
 from functools import lru_cache
 
 from .asset import Asset, PointCloud, N_POINTS
+from .categories import CATEGORIES
 from .primitives import PRIMITIVES, primitive_asset
+
+SPLITS = ("train", "val", "test")
+SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
+
+
+def _h(object_id: str) -> int:
+    return int.from_bytes(hashlib.sha256(object_id.encode()).digest()[:8], "big")
+
+
+@lru_cache(maxsize=1)
+def _procedural() -> tuple[dict[str, str], dict[str, str]]:
+    """({id: category}, {id: split}) of all procedural objects (cheap: string formatting + sha256)."""
+    cats, splits = {}, {}
+    for name, cat in CATEGORIES.items():
+        ids = [f"{name}_{i:03d}" for i in range(cat.count)]
+        cats.update(dict.fromkeys(ids, name))
+        # stratified by category: every category has train, val and test objects
+        ranked = sorted(ids, key=_h)
+        n_train = round(SPLIT_FRACTIONS[0] * len(ids))
+        n_val = round(SPLIT_FRACTIONS[1] * len(ids))
+        for k, oid in enumerate(ranked):
+            splits[oid] = "train" if k < n_train else "val" if k < n_train + n_val else "test"
+    return cats, splits
+
+
+def _hash_split(object_id: str) -> str:
+    u = (_h(object_id) % 10_000) / 10_000
+    return "train" if u < SPLIT_FRACTIONS[0] else "val" if u < SPLIT_FRACTIONS[0] + SPLIT_FRACTIONS[1] else "test"
+
+
+def _library() -> dict[str, dict]:
+    from .library import library_metas
+
+    return library_metas()
+
+
+def split_of(object_id: str) -> str:
+    """"train", "val" or "test". Procedural objects: 80/10/10 within each category by hash rank of the
+    id; imported objects: by hash of the id alone (stable whatever else is imported); primitives: train."""
+    if object_id in PRIMITIVES:
+        return "train"
+    cats, splits = _procedural()
+    if object_id in splits:
+        return splits[object_id]
+    return _hash_split(object_id)
+
+
+def _all_categories() -> dict[str, str]:
+    out = {oid: oid.split("_")[0] for oid in PRIMITIVES}
+    out.update(_procedural()[0])
+    for oid, meta in _library().items():
+        out.setdefault(oid, meta.get("category", "unknown"))
+    return out
 
 
 def list_objects(split: str | None = None, category: str | None = None) -> list[str]:
-    """Object ids, optionally filtered by split ("train", "val", "test") and category."""
-    ids = sorted(PRIMITIVES)
-    if category is not None:
-        ids = [i for i in ids if i.split("_")[0] == category]
-    if split is not None:
-        ids = [i for i in ids if split == "train"]  # primitives are all train objects
-    return ids
+    """All object ids (primitives + procedural + user library), optionally filtered by split and category."""
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    ids = _all_categories()
+    return sorted(oid for oid, cat in ids.items()
+                  if (category is None or cat == category) and (split is None or split_of(oid) == split))
 
 
-@lru_cache(maxsize=256)
+def list_categories() -> list[str]:
+    """Categories of procedural and imported objects (primitives excluded)."""
+    cats = set(CATEGORIES)
+    cats.update(m.get("category", "unknown") for m in _library().values())
+    return sorted(cats)
+
+
+def _procedural_index(object_id: str) -> tuple[str, int] | None:
+    cat, _, idx = object_id.rpartition("_")
+    if cat in CATEGORIES and idx.isdigit() and len(idx) == 3 and int(idx) < CATEGORIES[cat].count:
+        return cat, int(idx)
+    return None
+
+
+def _with_coacd(asset: Asset) -> Asset:
+    """Hulls from the CoACD disk cache now if present, else lazily on first `collision_hulls`."""
+    from .collision import coacd_hulls, hull_cache_path, load_cached_hulls, COACD_PARAMS
+
+    asset.hull_loader = coacd_hulls
+    asset.hulls = load_cached_hulls(hull_cache_path(asset.mesh))
+    asset.meta.setdefault("collision", {"method": "coacd", "params": dict(COACD_PARAMS)})
+    return asset
+
+
+@lru_cache(maxsize=512)
 def load_asset(object_id: str) -> Asset:
     if object_id in PRIMITIVES:
         return primitive_asset(object_id)
-    raise ValueError(f"unknown object {object_id!r}; known objects: {', '.join(list_objects())}")
+    proc = _procedural_index(object_id)
+    if proc is not None:
+        from .procedural import cached_generate, generator_key
+
+        cat_name, index = proc
+        cat = CATEGORIES[cat_name]
+        mesh, labels, params = cached_generate(cat_name, index)
+        asset = Asset(object_id=object_id, category=cat_name, mesh=mesh, face_parts=labels,
+                      part_names=list(cat.parts), density=cat.density,
+                      meta={"source": "procedural", "params": params, "material": cat.material,
+                            "generator": generator_key(), "split": split_of(object_id)})
+        return _with_coacd(asset)
+    lib = _library()
+    if object_id in lib:
+        from .library import read_library_object
+
+        meta = dict(lib[object_id])
+        mesh, labels = read_library_object(meta)
+        meta["split"] = split_of(object_id)
+        asset = Asset(object_id=object_id, category=meta["category"], mesh=mesh, face_parts=labels,
+                      part_names=list(meta["part_names"]), density=float(meta["density"]), meta=meta)
+        return _with_coacd(asset)
+    raise ValueError(f"unknown object {object_id!r}; see list_objects() ({len(list_objects())} objects)")
 
 
-__all__ = ["Asset", "PointCloud", "N_POINTS", "list_objects", "load_asset"]
+__all__ = ["Asset", "PointCloud", "N_POINTS", "CATEGORIES", "list_objects", "list_categories", "load_asset",
+           "split_of"]

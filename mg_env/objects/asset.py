@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Callable
 
 import numpy as np
 import trimesh
@@ -40,6 +41,8 @@ class Asset:
     density: float = DEFAULT_DENSITY
     hulls: list[np.ndarray] | None = None  # convex pieces (vertices, metres); None = convex hull of mesh
     meta: dict = field(default_factory=dict)
+    # Lazily computes `hulls` from the mesh (e.g. cached CoACD) the first time `collision_hulls` is read.
+    hull_loader: Callable[[trimesh.Trimesh], list[np.ndarray]] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.face_parts = np.asarray(self.face_parts, dtype=np.int32)
@@ -69,6 +72,8 @@ class Asset:
 
     @property
     def collision_hulls(self) -> list[np.ndarray]:
+        if self.hulls is None and self.hull_loader is not None:
+            self.hulls = self.hull_loader(self.mesh)
         if self.hulls is not None:
             return self.hulls
         return [np.asarray(self.mesh.convex_hull.vertices, dtype=np.float32)]
