@@ -27,7 +27,7 @@ def register_envs(hands=None, objects=None) -> list[str]:
             if eid in gym.registry:
                 continue
             kwargs = {"hand": hand} if obj is None else {"hand": hand, "objects": [obj]}
-            gym.register(id=eid, entry_point=ENTRY_POINT, kwargs=kwargs, max_episode_steps=1,
+            gym.register(id=eid, entry_point=ENTRY_POINT, kwargs=kwargs,
                          disable_env_checker=False)
             ids.append(eid)
     return ids

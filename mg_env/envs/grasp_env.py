@@ -82,7 +82,8 @@ class MultiGraspEnv(gym.Env):
         self.asset = None
         self.instruction = ""
         self._obs = None
-        self._last = None  # (grasp, link poses) for render
+        self._last = None  # last grasp, for render
+        self.last_wall_time = 0.0  # seconds the last step took
 
     # --- gymnasium API ---------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -123,7 +124,8 @@ class MultiGraspEnv(gym.Env):
         t0 = time.perf_counter()
         info = self.run_trial(grasp)
         info["clipped_joints"] = clipped
-        info["wall_time"] = time.perf_counter() - t0
+        # Wall time is kept out of `info` so that equal seeds and grasps give equal infos.
+        self.last_wall_time = time.perf_counter() - t0
         reward = 1.0 if info["success"] else 0.0
         return self._observation(), reward, True, False, info
 

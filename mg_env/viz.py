@@ -1,0 +1,84 @@
+"""Headless pictures of a grasp: hand surface points coloured by finger, over the object cloud.
+
+matplotlib's Agg backend needs no display and no render device, so this works everywhere;
+it is also what `render_mode="rgb_array"` returns.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .grasp import Grasp  # noqa: E402
+from .hands import HandSpec  # noqa: E402
+from .hands.surface import hand_points  # noqa: E402
+
+FINGER_COLOURS = {"thumb": "tab:red", "index": "tab:orange", "middle": "tab:green", "ring": "tab:blue",
+                  "little": "tab:purple", "left": "tab:orange", "right": "tab:green", "palm": "dimgray",
+                  "other": "silver"}
+
+
+def hand_cloud(spec: HandSpec, grasp: Grasp) -> tuple[np.ndarray, list[str]]:
+    """Hand surface points in the object frame, and the finger of each point."""
+    hp = hand_points(spec)
+    poses = spec.tree.link_poses(dict(zip(spec.tree.active_joint_names, spec.tree_qpos(grasp.joints))),
+                                 root_pose=grasp.to_matrix())
+    fingers = [spec.finger_of_link(hp.link_names[i]) for i in hp.link_index]
+    return hp.posed(poses), fingers
+
+
+def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, title: str = "",
+               ax=None, max_object_points: int = 3000):
+    """Draw one grasp into a 3D matplotlib axis (made if `ax` is None); returns the figure."""
+    fig = None
+    if ax is None:
+        fig = plt.figure(figsize=(5, 5), dpi=100)
+        ax = fig.add_subplot(projection="3d")
+    cloud = []
+    if points is not None:
+        step = max(1, len(points) // max_object_points)
+        p = np.asarray(points)[::step]
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c="lightsteelblue", alpha=0.6, label="object")
+        cloud.append(p)
+    if grasp is not None:
+        h, fingers = hand_cloud(spec, grasp)
+        fingers = np.array(fingers)
+        for f in dict.fromkeys(fingers):
+            sel = fingers == f
+            ax.scatter(h[sel, 0], h[sel, 1], h[sel, 2], s=2, c=FINGER_COLOURS.get(f, "k"), label=f)
+        cloud.append(h)
+    if cloud:
+        allp = np.concatenate(cloud)
+        c, r = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-3
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="upper left", fontsize=6, markerscale=4)
+    return fig if fig is not None else ax.figure
+
+
+def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
+                   title: str = "") -> Path:
+    fig = plot_grasp(spec, grasp, points, title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None) -> np.ndarray:
+    """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns)."""
+    fig = plot_grasp(spec, grasp, points, title=spec.title)
+    fig.canvas.draw()
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return rgb
