@@ -62,20 +62,29 @@ def load_cached_hulls(path: Path) -> list[np.ndarray] | None:
 
 
 def run_coacd(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndarray]:
-    """Decompose now (no cache): list of hull vertex arrays, float32 metres."""
-    import coacd
+    """Decompose now (no cache): list of hull vertex arrays, float32 metres.
+
+    CoACD runs in a child process (`_coacd_worker`) because it can abort on a C++ assertion for
+    some inputs. If it fails with the given params it is retried with preprocess_mode="on" (manifold
+    remeshing first), and as a last resort the convex hull of the mesh is returned.
+    """
+    import subprocess
+    import sys
+    import tempfile
 
     params = dict(COACD_PARAMS if params is None else params)
-    try:
-        coacd.set_log_level("error")
-    except Exception:
-        pass
-    cm = coacd.Mesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32))
-    parts = coacd.run_coacd(cm, **params)
-    hulls = [np.asarray(v, dtype=np.float32) for v, _f in parts if len(v) >= 4]
-    if not hulls:  # never leave an object without collision
-        hulls = [np.asarray(mesh.convex_hull.vertices, dtype=np.float32)]
-    return hulls
+    attempts = [params] + ([dict(params, preprocess_mode="on")] if params.get("preprocess_mode") != "on" else [])
+    with tempfile.TemporaryDirectory(prefix="mg_coacd_") as d:
+        src, dst = Path(d) / "in.npz", Path(d) / "out.npz"
+        np.savez(src, vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int32))
+        for p in attempts:
+            r = subprocess.run([sys.executable, "-m", "mg_env.objects._coacd_worker", str(src), str(dst), json.dumps(p)],
+                               capture_output=True, text=True)
+            if r.returncode == 0 and dst.exists():
+                hulls = load_cached_hulls(dst)
+                if hulls:
+                    return hulls
+    return [np.asarray(mesh.convex_hull.vertices, dtype=np.float32)]
 
 
 def coacd_hulls(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndarray]:
