@@ -1,4 +1,7 @@
-"""Hand-written grasps shared by the tests, the demo and the benchmark (object frame, metres)."""
+"""Hand-written reference grasps (object frame, metres): the demo, the tests and the benchmark use them.
+
+Each hand has one grasp that should lift its object and three ways to spoil it that must fail.
+"""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -16,11 +19,16 @@ def good_grasps() -> dict[str, tuple[str, Grasp]]:
     """hand -> (object id, grasp that should lift the object)."""
     shadow_q = [0, 0.9, 0.54, 0.54] * 3 + [0, 0, 0.9, 0.54, 0.54] + [0.0, 0.4, 0.0, 0.3, -0.3]
     return {
-        "panda": ("cube_4cm", Grasp("panda", [0, 0, 0.105], _DOWN, [0.04])),
+        "panda": ("cube_4cm", panda_top_down(0.04)),
         "allegro": ("cylinder_6x12cm", Grasp("allegro", [0.045, 0.03, 0.0], _ALLEGRO_SIDE,
                                              [0, 1.1, 1.1, 1.1] * 3 + [1.2, 0.6, 0.5, 0.5])),
         "shadow": ("cylinder_6x12cm", Grasp("shadow", [0.05, -0.12, 0.0], _SHADOW_SIDE, shadow_q)),
     }
+
+
+def panda_top_down(width: float) -> Grasp:
+    """Panda gripper from above, finger pads level with the object centre, `width` open."""
+    return Grasp("panda", [0.0, 0.0, 0.105], _DOWN, [width])
 
 
 def far_away(g: Grasp) -> Grasp:
@@ -38,3 +46,6 @@ def open_hand(g: Grasp) -> Grasp:
 def wrist_inside(g: Grasp) -> Grasp:
     """The wrist at the object centre: the hand starts deep inside the object."""
     return Grasp(g.hand, np.zeros(3), g.rotation, g.joints)
+
+
+SPOILERS = {"30 cm away": far_away, "open hand": open_hand, "wrist inside": wrist_inside}

@@ -42,14 +42,14 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
     if points is not None:
         step = max(1, len(points) // max_object_points)
         p = np.asarray(points)[::step]
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=1, c="lightsteelblue", alpha=0.6, label="object")
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.5, c="silver", alpha=0.5, label="object")
         cloud.append(p)
     if grasp is not None:
         h, fingers = hand_cloud(spec, grasp)
         fingers = np.array(fingers)
         for f in dict.fromkeys(fingers):
             sel = fingers == f
-            ax.scatter(h[sel, 0], h[sel, 1], h[sel, 2], s=2, c=FINGER_COLOURS.get(f, "k"), label=f)
+            ax.scatter(h[sel, 0], h[sel, 1], h[sel, 2], s=1.5, c=FINGER_COLOURS.get(f, "k"), label=f)
         cloud.append(h)
     if cloud:
         allp = np.concatenate(cloud)
@@ -65,9 +65,17 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
     return fig if fig is not None else ax.figure
 
 
+VIEWS = ((20, -60), (85, -90))  # (elevation, azimuth): an oblique view and a top view
+
+
 def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
                    title: str = "") -> Path:
-    fig = plot_grasp(spec, grasp, points, title)
+    """Two views of the grasp side by side, as a PNG."""
+    fig = plt.figure(figsize=(10, 5), dpi=100)
+    for k, (elev, azim) in enumerate(VIEWS):
+        ax = fig.add_subplot(1, len(VIEWS), k + 1, projection="3d")
+        plot_grasp(spec, grasp, points, f"{title} (elev {elev}, azim {azim})", ax=ax)
+        ax.view_init(elev=elev, azim=azim)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")

@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 import mg_env
 from mg_env import Grasp
 from mg_env.objects import PRIMITIVES
-from grasps import far_away, good_grasps, open_hand, wrist_inside
+from mg_env.reference_grasps import far_away, good_grasps, open_hand, wrist_inside
 
 HANDS = ["allegro", "shadow", "panda"]
 GOOD = good_grasps()

@@ -1,0 +1,1 @@
+"""Grasp generators that call env.step(grasp)."""

@@ -1,0 +1,60 @@
+"""Demo: a few hand-written grasps per hand on the primitive objects, judged by SAPIEN physics.
+
+    python examples/demo.py [--out outputs/demo]
+
+Prints a table (hand, object, grasp, success, lift height, contacts) and saves one PNG per hand
+showing the hand at its reference grasp with the object point cloud.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import gymnasium as gym
+
+import mg_env
+from mg_env.reference_grasps import SPOILERS, good_grasps, panda_top_down
+from mg_env.viz import save_grasp_png
+
+
+def trials():
+    """(hand, object, label, grasp): each reference grasp, its spoiled versions, Panda on all primitives."""
+    for hand, (obj, g) in good_grasps().items():
+        yield hand, obj, "reference", g
+        for label, spoil in SPOILERS.items():
+            yield hand, obj, label, spoil(g)
+    for obj, width in [("cube_6cm", 0.06), ("sphere_6cm", 0.06), ("cylinder_6x12cm", 0.06)]:
+        yield "panda", obj, "top-down", panda_top_down(width)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("outputs/demo"))
+    args = ap.parse_args()
+
+    envs, rows = {}, []
+    for hand, obj, label, grasp in trials():
+        env = envs.setdefault((hand, obj), gym.make(mg_env.env_id(hand, obj)))
+        obs, _ = env.reset(seed=0)
+        _, reward, _, _, info = env.step(grasp)
+        rows.append((hand, obj, label, "yes" if reward else "no", f"{info['lift_height'] * 100:6.1f}",
+                     f"{info['max_penetration'] * 100:5.2f}", str(info["n_contacts"]),
+                     ",".join(info["fingers_in_contact"]) or "-"))
+    header = ("hand", "object", "grasp", "success", "lift (cm)", "pen (cm)", "contacts", "fingers")
+    widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
+    line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
+    print(line(header))
+    print("  ".join("-" * w for w in widths))
+    for r in rows:
+        print(line(r))
+
+    for hand, (obj, g) in good_grasps().items():
+        env = envs[(hand, obj)]
+        obs, _ = env.reset(seed=0)
+        path = save_grasp_png(mg_env.get_hand(hand), g, obs["points"], args.out / f"{hand}.png",
+                              title=f"{mg_env.get_hand(hand).title} on {obj}")
+        print(f"saved {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# One-time (idempotent) set-up: system library for open3d, CPU torch, and this package with test extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+
+# open3d's wheel links libusb-1.0 and libgomp, which slim Debian images lack.
+if ! ldconfig -p | grep -q "libusb-1.0.so.0" || ! ldconfig -p | grep -q "libgomp.so.1"; then
+  if [ "$(id -u)" = "0" ]; then
+    apt-get update -qq && apt-get install -y -qq libusb-1.0-0 libgomp1 >/dev/null
+  else
+    echo "setup: please install libusb-1.0-0 and libgomp1 (apt-get), open3d needs them" >&2
+  fi
+fi
+
+# torch first and pinned, so that no dependency resolution pulls a multi-GB CUDA build where the
+# CPU wheel of 2.13.0 is available (it lies on disk on the project's machines).
+if ! $PY -c "import torch" 2>/dev/null; then
+  $PY -m pip install -q "torch==2.13.0"
+fi
+$PY -m pip install -q -e ".[dev]"

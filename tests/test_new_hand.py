@@ -1,0 +1,42 @@
+"""A fourth hand is a new HandSpec and nothing else: ManiSkill's Ability hand, declared here."""
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils.env_checker import check_env
+
+import mg_env
+from mg_env import Grasp, HandSpec
+from mg_env.hands import DriveGains, package_dir, register_hand
+from mg_env.hands.kinematics import load_urdf
+
+_URDF = "assets/robots/ability_hand/ability_hand_right.urdf"
+_FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+
+ABILITY = HandSpec(
+    name="ability",
+    title="Ability Hand",
+    model=f"mani-skill: {_URDF}",
+    load_tree=lambda: load_urdf(package_dir("mani_skill") / _URDF),
+    # The URDF couples q2 to q1 with a mimic tag that has an offset; this spec drives both freely.
+    joint_names=tuple(f"{f}_q{i}" for f in _FINGERS for i in (1, 2)),
+    open_pose=(0.0,) * 10,
+    squeeze=(-1, 1) + (1, 1) * 4,
+    fingers={"thumb": ("thumb_L1", "thumb_L2"), "index": ("index_L1", "index_L2"),
+             "middle": ("middle_L1", "middle_L2"), "ring": ("ring_L1", "ring_L2"),
+             "little": ("pinky_L1", "pinky_L2")},
+    palm_links=("base", "thumb_base"),
+    approach=(0.0, 0.0, 1.0),
+    drive=DriveGains(stiffness=300.0, damping=10.0, force_limit=10.0),
+)
+
+
+def test_fourth_hand_is_just_a_spec():
+    register_hand(ABILITY)
+    ids = mg_env.register_envs(hands=["ability"], objects=["cube_6cm"])
+    assert "MultiGrasp-Ability-v0" in ids and "MultiGrasp-Ability-cube_6cm-v0" in ids
+    env = gym.make("MultiGrasp-Ability-cube_6cm-v0")
+    assert env.action_space.shape == (16,)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.reset(seed=0)
+    far = Grasp("ability", [0.3, 0.0, 0.0], [0.0, 0.0, 0.0], np.zeros(10))
+    _, reward, _, _, info = env.step(far)
+    assert reward == 0.0 and info["n_contacts"] == 0
