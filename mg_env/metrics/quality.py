@@ -10,6 +10,7 @@ from scipy.spatial import QhullError
 from .geometry import PosedHand, as_spec_and_vector, object_query, posed_hand
 
 CONTACT_RADIUS = 0.01  # m: a link contributes a contact if its nearest point is within 1 cm
+TIE_TOL = 0.0005  # m: link points this close to the link's nearest distance are averaged
 MU = 1.0
 N_EDGES = 8
 TORQUE_SCALE = 10.0  # 1/m: torque = 10 * ((p - c) x f), the UniDexGrasp / DexGYS convention
@@ -75,21 +76,30 @@ def q1_from_contacts(points, normals, center, **kw) -> float:
 def grasp_contacts(ph: PosedHand, asset, hand_sd: np.ndarray | None = None):
     """Q1 contacts: per hand link, the object surface point nearest to the link's points (the link
     point of smallest signed distance), kept when that distance is below CONTACT_RADIUS.
-    Returns (links, points, outward normals, tangent refs (K, 2, 3): the link's x and y axes)."""
+    Ties are averaged: the link points within TIE_TOL of the smallest distance all count, and the
+    contact is the mean of their nearest surface points (normal: their mean normal), so a flat pad on
+    a flat face gives the centre of the touching patch instead of an arbitrary (rotation-dependent)
+    corner. Returns (links, points, outward normals, tangent refs (K, 2, 3): the link's x and y axes)."""
     q = object_query(asset)
     sd = q.signed_distance(ph.points) if hand_sd is None else hand_sd
-    links, sel = [], []
+    links, groups = [], []
     for k, name in enumerate(ph.link_names):
         idx = np.flatnonzero(ph.link_index == k)
         if len(idx) == 0:
             continue
-        i = idx[np.argmin(sd[idx])]
-        if sd[i] < CONTACT_RADIUS:
+        m = sd[idx].min()
+        if m < CONTACT_RADIUS:
             links.append(name)
-            sel.append(i)
-    cp, cn, _ = q.closest(ph.points[sel])
-    refs = np.stack([ph.poses[l][:3, :2].T for l in links]) if links else np.zeros((0, 2, 3))
-    return links, cp, cn, refs
+            groups.append(idx[sd[idx] <= m + TIE_TOL])
+    if not links:
+        return [], np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 2, 3))
+    cp, cn, _ = q.closest(ph.points[np.concatenate(groups)])
+    split = np.cumsum([len(g) for g in groups])[:-1]
+    P = np.stack([c.mean(0) for c in np.split(cp, split)])
+    N = np.stack([n.mean(0) for n in np.split(cn, split)])
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    refs = np.stack([ph.poses[l][:3, :2].T for l in links])
+    return links, P, N, refs
 
 
 def q1(spec, grasp, asset, penetration_cm: float | None = None, _posed=None, _hand_sd=None) -> float:
