@@ -5,9 +5,17 @@ Importing mg_env registers the gymnasium ids (cheap: no mesh or physics work hap
 from .grasp import Grasp
 from .hands import HANDS, HandSpec, get_hand, register_hand
 from .physics import PhysicsConfig
-from .envs import MultiGraspEnv, env_id, register_envs
+from .envs import env_id, register_envs
 
 register_envs()
+
+
+def __getattr__(name: str):
+    if name == "MultiGraspEnv":  # imports SAPIEN: only on demand
+        from .envs.grasp_env import MultiGraspEnv
+
+        return MultiGraspEnv
+    raise AttributeError(name)
 
 __all__ = ["Grasp", "HANDS", "HandSpec", "MultiGraspEnv", "PhysicsConfig", "env_id", "get_hand",
            "register_envs", "register_hand"]

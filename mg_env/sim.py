@@ -61,6 +61,7 @@ class GraspScene:
         self.object: physx.PhysxRigidDynamicComponent | None = None
         self.object_entity: sapien.Entity | None = None
         self.asset: Asset | None = None
+        self.park_hand()
 
     # --- building ------------------------------------------------------------------------
     def _build_hand(self) -> physx.PhysxArticulation:
@@ -170,6 +171,20 @@ class GraspScene:
         self.object.angular_velocity = np.zeros(3)
         self.object.disable_gravity = not gravity
         self.object.wake_up()
+
+    def rest_on_ground(self, clearance: float = 0.001) -> np.ndarray:
+        """Put the object upright just above the ground, gravity on; returns its pose."""
+        low = min(float(np.asarray(h)[:, 2].min()) for h in self.asset.collision_hulls)
+        T = np.eye(4)
+        T[2, 3] = -low + clearance
+        self.place_object(T, gravity=True)
+        return T
+
+    def park_hand(self) -> None:
+        """Move the hand 1.5 m above the object, out of the way between trials."""
+        T = np.eye(4)
+        T[:3, 3] = self.object_origin + np.array([0.0, 0.0, 1.5])
+        self.set_hand(T, np.zeros(len(self.joints) - 6))
 
     def set_hand(self, T_world: np.ndarray, tree_q: np.ndarray) -> None:
         """Teleport the hand: wrist at `T_world`, tree joints at `tree_q`, drives holding there."""

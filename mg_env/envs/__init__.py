@@ -3,7 +3,16 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from .grasp_env import PROTOCOLS, MultiGraspEnv
+PROTOCOLS = ("lift", "six_directions")
+
+
+def __getattr__(name: str):
+    # The env class pulls in SAPIEN; import it only when asked for (gym.make does it by entry point).
+    if name == "MultiGraspEnv":
+        from .grasp_env import MultiGraspEnv
+
+        return MultiGraspEnv
+    raise AttributeError(name)
 
 ENTRY_POINT = "mg_env.envs.grasp_env:MultiGraspEnv"
 

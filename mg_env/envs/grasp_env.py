@@ -23,8 +23,10 @@ from ..objects import N_POINTS, list_objects, load_asset
 from ..physics import PhysicsConfig
 from ..sim import GraspScene
 
-PROTOCOLS = ("lift", "six_directions")
+from . import PROTOCOLS
 _TEXT = string.printable
+# What step() adds to info from mg_env.metrics: nothing, the grasp as placed, or also as closed.
+METRICS = (None, "placed", "closed")
 SIX_DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
 
 
@@ -47,13 +49,17 @@ class MultiGraspEnv(gym.Env):
         strict: bool = False,
         render_mode: str | None = None,
         n_points: int = N_POINTS,
+        metrics: str | None = "placed",
     ):
         self.spec_hand = get_hand(hand)
         if protocol not in PROTOCOLS:
             raise ValueError(f"protocol {protocol!r} is not one of {PROTOCOLS}")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
+        if metrics not in METRICS:
+            raise ValueError(f"metrics {metrics!r} is not one of {METRICS}")
         self.protocol, self.strict, self.render_mode, self.n_points = protocol, strict, render_mode, n_points
+        self.metrics = metrics
         self.physics = PhysicsConfig.make(physics)
         self.objects = list(objects) if objects is not None else list_objects(split=split, category=category)
         if not self.objects:
@@ -105,6 +111,7 @@ class MultiGraspEnv(gym.Env):
             self.asset = load_asset(object_id)
             self.sim.set_object(self.asset)
         self.sim.place_object()
+        self.sim.park_hand()
         self._last = None
         pc = self.asset.point_cloud(self.n_points)
         self._obs = {
@@ -191,6 +198,8 @@ class MultiGraspEnv(gym.Env):
         obj_z0 = sim.object_pose()[2, 3]
         info = {"protocol": self.protocol}
         closed_contacts = sim.hand_object_contacts()
+        if self.metrics == "closed":
+            info["metrics_closed"] = self._metrics(self._closed_grasp())
 
         if self.protocol == "lift":
             sim.object.disable_gravity = False
@@ -245,4 +254,18 @@ class MultiGraspEnv(gym.Env):
             object=self.asset.object_id,
             hand=spec.name,
         )
+        if self.metrics is not None:
+            info["metrics"] = self._metrics(grasp)
         return info
+
+    def _metrics(self, grasp: Grasp) -> dict:
+        from ..metrics import grasp_metrics
+
+        return grasp_metrics(self.spec_hand, grasp, self.asset)
+
+    def _closed_grasp(self) -> Grasp:
+        """The hand as the simulation closed it, as a grasp in the object frame."""
+        sim, spec = self.sim, self.spec_hand
+        T = np.linalg.inv(sim.object_pose()) @ sim.link_pose(spec.tree.root)
+        tree_q = sim.hand.get_qpos()[6:]
+        return Grasp.from_matrix(spec, T, spec.grasp_joints(tree_q))

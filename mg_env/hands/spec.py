@@ -106,6 +106,10 @@ class HandSpec:
         """Tree (articulation) joint positions for grasp joint values."""
         return self.drive_matrix @ np.asarray(joints, dtype=np.float64)
 
+    def grasp_joints(self, tree_q: np.ndarray) -> np.ndarray:
+        """Grasp joint values from tree joint positions (least squares through the coupling)."""
+        return np.linalg.lstsq(self.drive_matrix, np.asarray(tree_q, dtype=np.float64), rcond=None)[0]
+
     def finger_of_link(self, link: str) -> str:
         for finger, links in self.fingers.items():
             if link in links:

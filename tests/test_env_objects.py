@@ -1,0 +1,57 @@
+"""The env with the object library: registered ids, splits, coacd collision models in physics."""
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import mg_env
+from mg_env.objects import list_objects, load_asset
+
+LIBRARY_OBJECTS = ["carton_001", "mug_000"]  # a few only: each one costs a coacd run on a cold cache
+
+
+def test_pair_ids_resolve_without_mesh_work():
+    ids = [k for k in gym.registry if k.startswith("MultiGrasp-")]
+    assert "MultiGrasp-Allegro-mug_003-v0" in ids and "MultiGrasp-Panda-v0" in ids
+    assert len(ids) == 3 * (len(list_objects()) + 1)
+    env = gym.make("MultiGrasp-Shadow-mug_003-v0")
+    assert env.unwrapped.objects == ["mug_003"] and env.unwrapped.asset is None
+
+
+def test_env_samples_from_split_and_category():
+    env = gym.make("MultiGrasp-Panda-v0", split="test", category="mug").unwrapped
+    assert env.objects == list_objects(split="test", category="mug") and len(env.objects) >= 2
+    assert not set(env.objects) & set(list_objects(split="train"))
+    with pytest.raises(ValueError, match="no objects"):
+        gym.make("MultiGrasp-Panda-v0", category="spaceship")
+
+
+@pytest.mark.parametrize("object_id", LIBRARY_OBJECTS + ["cylinder_6x12cm"])
+def test_object_rests_on_ground(object_id):
+    """The collision model is sane: dropped 1 mm onto the ground, the object stays put."""
+    env = gym.make(mg_env.env_id("panda", object_id)).unwrapped
+    env.reset(seed=0)
+    asset = load_asset(object_id)
+    body = env.sim.object
+    assert len(body.collision_shapes) == len(asset.collision_hulls)
+    assert body.mass == pytest.approx(min(asset.mass, env.physics.object_max_mass), rel=1e-4)
+    T0 = env.sim.rest_on_ground()
+    env.sim.step(int(env.physics.sim_hz))  # 1 s
+    T1 = env.sim.object_pose()
+    assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 0.005
+    assert np.degrees(np.arccos(np.clip((np.trace(T0[:3, :3].T @ T1[:3, :3]) - 1) / 2, -1, 1))) < 3
+
+
+def test_library_object_grasped_through_env():
+    """A library carton goes through the same env.step as the primitives: good and bad grasps."""
+    from mg_env.reference_grasps import far_away, panda_top_down
+
+    width = float(load_asset("carton_001").extents[1])  # the gripper closes along the object's y
+    assert width < 0.07
+    grasp = panda_top_down(width + 0.01)
+    env = gym.make(mg_env.env_id("panda", "carton_001"))
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(grasp)
+    assert reward == 1.0, info
+    assert info["metrics"]["contacts"]["object_name"] == "carton"
+    _, reward, _, _, info = env.step(far_away(grasp))
+    assert reward == 0.0
