@@ -167,3 +167,6 @@ def test_contact_texts_hand_forms():
     assert contact_text_general(rec) is None
     assert contact_text_detailed(rec) == "The thumb touches the mug's body; the index finger touches the handle."
     assert contact_text_detailed(ContactRecord("mug", False)) == "The hand does not touch the mug."
+    rec = ContactRecord("mug", True, fingers={"left": ["body", "handle"], "right": ["body"]}, palm=["body"])
+    assert contact_text_detailed(rec) == "Both fingers touch the mug's body; the left finger touches the handle; the palm touches the body."
+    assert contact_text_general(rec) is None

@@ -90,6 +90,8 @@ def _finger_subject(fingers: list[str]) -> tuple[str, bool]:
     if len(fingers) == 1:
         f = fingers[0]
         return ("The thumb", False) if f == "thumb" else (f"The {f} finger", False)
+    if set(fingers) == {"left", "right"}:
+        return "Both fingers", True
     return f"The {_and(fingers)} fingers", True
 
 
