@@ -3,7 +3,8 @@
     python bench/step.py [--trials 30] [--out bench/results/step.json]
 
 Targets on a 2-core CPU: step median <= 100 ms (Allegro, Panda), <= 150 ms (Shadow);
-reset to an already-seen object <= 50 ms.
+reset to an already-seen object <= 50 ms. Steps are timed with metrics off (physics only) and with
+the default metrics="placed" (penetration, contacts, Q1 of the grasp as placed).
 """
 from __future__ import annotations
 
@@ -35,12 +36,14 @@ def main() -> None:
     rng = np.random.default_rng(0)
     for hand, (obj, grasp) in good_grasps().items():
         t = time.perf_counter()
-        env = gym.make(mg_env.env_id(hand, obj))
+        env = gym.make(mg_env.env_id(hand, obj), metrics=None)
+        env_m = gym.make(mg_env.env_id(hand, obj), metrics="placed")
+        env_m.reset(seed=0)
         make_s = time.perf_counter() - t
         t = time.perf_counter()
         env.reset(seed=0)
         first_reset = time.perf_counter() - t
-        resets, steps, successes = [], [], 0
+        resets, steps, steps_m, successes = [], [], [], 0
         for k in range(args.trials):
             t = time.perf_counter()
             env.reset(seed=k)
@@ -51,16 +54,20 @@ def main() -> None:
             _, reward, _, _, info = env.step(g)
             steps.append(time.perf_counter() - t)
             successes += int(reward)
+            t = time.perf_counter()
+            env_m.step(g)
+            steps_m.append(time.perf_counter() - t)
         results["hands"][hand] = {
             "object": obj, "make_s": make_s, "first_reset_ms": first_reset * 1000,
-            "reset_seen_object": stats(resets), "step": stats(steps),
+            "reset_seen_object": stats(resets), "step": stats(steps), "step_with_metrics": stats(steps_m),
             "sim_steps_per_trial": info["sim_steps"], "success_rate": successes / args.trials,
         }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
-    print(f"{'hand':8s} {'step median':>12s} {'step p90':>9s} {'reset median':>13s} {'reset p90':>10s} {'sim steps':>9s} {'success':>8s}")
+    print("step: metrics=None (physics only); +metrics: metrics='placed' (the default)")
+    print(f"{'hand':8s} {'step median':>12s} {'step p90':>9s} {'+metrics med':>13s} {'reset median':>13s} {'reset p90':>10s} {'sim steps':>9s} {'success':>8s}")
     for hand, r in results["hands"].items():
-        print(f"{hand:8s} {r['step']['median_ms']:10.1f}ms {r['step']['p90_ms']:7.1f}ms "
+        print(f"{hand:8s} {r['step']['median_ms']:10.1f}ms {r['step']['p90_ms']:7.1f}ms {r['step_with_metrics']['median_ms']:11.1f}ms "
               f"{r['reset_seen_object']['median_ms']:11.2f}ms {r['reset_seen_object']['p90_ms']:8.2f}ms "
               f"{r['sim_steps_per_trial']:9d} {r['success_rate']:8.2f}")
     print(f"wrote {args.out}")

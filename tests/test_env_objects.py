@@ -55,3 +55,34 @@ def test_library_object_grasped_through_env():
     assert info["metrics"]["contacts"]["object_name"] == "carton"
     _, reward, _, _, info = env.step(far_away(grasp))
     assert reward == 0.0
+
+
+def test_imported_mesh_works_in_env(tmp_path, monkeypatch):
+    """A user's multi-part mesh, imported with the command line tool, is grasped like a built-in."""
+    import trimesh
+
+    from dataset_tools.import_mesh import main as import_mesh
+    from mg_env.reference_grasps import far_away, panda_top_down
+
+    monkeypatch.setenv("MG_ENV_LIBRARY", str(tmp_path / "library"))
+    parts = tmp_path / "block"
+    parts.mkdir()
+    # a 5 x 4 x 5 cm block (part "body") with a 2 cm cap on top (part "cap"), in millimetres
+    trimesh.creation.box(extents=(50, 40, 50)).export(parts / "body.stl")
+    cap = trimesh.creation.box(extents=(30, 30, 20))
+    cap.apply_translation((0, 0, 35))
+    cap.export(parts / "cap.stl")
+    assert import_mesh([str(parts), "--category", "block", "--units", "mm", "--id", "myblock_000"]) == 0
+
+    assert "myblock_000" in list_objects(category="block")
+    assert "MultiGrasp-Panda-myblock_000-v0" in mg_env.register_envs(objects=["myblock_000"])
+    asset = load_asset("myblock_000")
+    assert set(asset.part_names) == {"body", "cap"} and asset.extents[2] == pytest.approx(0.07, abs=1e-3)
+    env = gym.make("MultiGrasp-Panda-myblock_000-v0")
+    env.reset(seed=0)
+    grasp = panda_top_down(0.05)  # from above: the palm rests on the cap, the fingers close on the body
+    _, reward, _, _, info = env.step(grasp)
+    assert reward == 1.0, info
+    assert "body" in info["metrics"]["contact_text_detailed"]
+    _, reward, _, _, _ = env.step(far_away(grasp))
+    assert reward == 0.0
