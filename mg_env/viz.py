@@ -25,10 +25,8 @@ FINGER_COLOURS = {"thumb": "tab:red", "index": "tab:orange", "middle": "tab:gree
 def hand_cloud(spec: HandSpec, grasp: Grasp) -> tuple[np.ndarray, list[str]]:
     """Hand surface points in the object frame, and the finger of each point."""
     hp = hand_points(spec)
-    poses = spec.tree.link_poses(dict(zip(spec.tree.active_joint_names, spec.tree_qpos(grasp.joints))),
-                                 root_pose=grasp.to_matrix())
     fingers = [spec.finger_of_link(hp.link_names[i]) for i in hp.link_index]
-    return hp.posed(poses), fingers
+    return hp.posed(spec.link_poses(grasp.to_matrix(), grasp.joints)), fingers
 
 
 def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, title: str = "",

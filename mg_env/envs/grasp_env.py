@@ -110,6 +110,10 @@ class MultiGraspEnv(gym.Env):
         if self.asset is None or self.asset.object_id != object_id:
             self.asset = load_asset(object_id)
             self.sim.set_object(self.asset)
+            if self.metrics is not None:  # build the metrics' open3d scene now, not in the first step
+                from ..metrics import object_query
+
+                object_query(self.asset)
         self.sim.place_object()
         self.sim.park_hand()
         self._last = None

@@ -106,6 +106,11 @@ class HandSpec:
         """Tree (articulation) joint positions for grasp joint values."""
         return self.drive_matrix @ np.asarray(joints, dtype=np.float64)
 
+    def link_poses(self, wrist: np.ndarray, joints: np.ndarray) -> dict[str, np.ndarray]:
+        """4x4 pose of every link, in the frame of the 4x4 `wrist` pose, for grasp joint values."""
+        q = dict(zip(self.tree.active_joint_names, self.tree_qpos(joints)))
+        return self.tree.link_poses(q, root_pose=wrist)
+
     def grasp_joints(self, tree_q: np.ndarray) -> np.ndarray:
         """Grasp joint values from tree joint positions (least squares through the coupling)."""
         return np.linalg.lstsq(self.drive_matrix, np.asarray(tree_q, dtype=np.float64), rcond=None)[0]

@@ -36,19 +36,11 @@ def as_spec_and_vector(grasp, spec: HandSpec | str | None = None) -> tuple[HandS
     return s, v
 
 
-def wrist_matrix(v: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(v[3:6]).as_matrix()
-    T[:3, 3] = v[:3]
-    return T
-
-
 def link_poses(spec: HandSpec, v: np.ndarray) -> dict[str, np.ndarray]:
     """Object-frame 4x4 pose of every link for grasp vector `v` (numpy reference FK)."""
-    q = dict(zip(spec.tree.active_joint_names, spec.tree_qpos(v[6:])))
-    return spec.tree.link_poses(q, wrist_matrix(v))
+    from ..grasp import Grasp
+
+    return spec.link_poses(Grasp.from_vector(spec, v).to_matrix(), v[6:])
 
 
 @dataclass
