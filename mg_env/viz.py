@@ -1,21 +1,26 @@
 """Headless pictures of a grasp: hand surface points coloured by finger, over the object cloud.
 
-matplotlib's Agg backend needs no display and no render device, so this works everywhere;
-it is also what `render_mode="rgb_array"` returns.
+Figures are drawn on matplotlib's Agg canvas directly (no pyplot, no global backend change), so
+this needs no display and no render device and leaves notebooks' inline backend alone; it is also
+what `render_mode="rgb_array"` returns.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .grasp import Grasp
+from .hands import HandSpec
+from .hands.surface import hand_points
 
-from .grasp import Grasp  # noqa: E402
-from .hands import HandSpec  # noqa: E402
-from .hands.surface import hand_points  # noqa: E402
+
+def new_figure(figsize=(5, 5), dpi=100) -> Figure:
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
 
 FINGER_COLOURS = {"thumb": "tab:red", "index": "tab:orange", "middle": "tab:green", "ring": "tab:blue",
                   "little": "tab:purple", "left": "tab:orange", "right": "tab:green", "palm": "dimgray",
@@ -34,7 +39,7 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
     """Draw one grasp into a 3D matplotlib axis (made if `ax` is None); returns the figure."""
     fig = None
     if ax is None:
-        fig = plt.figure(figsize=(5, 5), dpi=100)
+        fig = new_figure()
         ax = fig.add_subplot(projection="3d")
     cloud = []
     if points is not None:
@@ -69,7 +74,7 @@ VIEWS = ((20, -60), (85, -90))  # (elevation, azimuth): an oblique view and a to
 def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
                    title: str = "") -> Path:
     """Two views of the grasp side by side, as a PNG."""
-    fig = plt.figure(figsize=(10, 5), dpi=100)
+    fig = new_figure(figsize=(10, 5))
     for k, (elev, azim) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), k + 1, projection="3d")
         plot_grasp(spec, grasp, points, f"{title} (elev {elev}, azim {azim})", ax=ax)
@@ -77,7 +82,6 @@ def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | Non
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
     return path
 
 
@@ -85,6 +89,4 @@ def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | N
     """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns)."""
     fig = plot_grasp(spec, grasp, points, title=spec.title)
     fig.canvas.draw()
-    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    plt.close(fig)
-    return rgb
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()

@@ -34,35 +34,20 @@ def _draw(ax, asset, elev: float = 20.0, azim: float = -60.0) -> None:
 
 def plot_asset(asset, path, elev: float = 20.0, azim: float = -60.0) -> Path:
     """Render `asset` to a PNG at `path`, parts coloured, legend of part names."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(4, 4), dpi=100)
-    _draw(fig.add_subplot(111, projection="3d"), asset, elev, azim)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return plot_assets([asset], path, cols=1, size=4.0, dpi=100, elev=elev, azim=azim)
 
 
-def plot_assets(assets, path, cols: int = 4) -> Path:
+def plot_assets(assets, path, cols: int = 4, size: float = 3.0, dpi: int = 90,
+                elev: float = 20.0, azim: float = -60.0) -> Path:
     """A grid of several assets in one PNG (contact sheet)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..viz import new_figure
 
     rows = (len(assets) + cols - 1) // cols
-    fig = plt.figure(figsize=(3 * cols, 3 * rows), dpi=90)
+    fig = new_figure(figsize=(size * cols, size * rows), dpi=dpi)
     for i, a in enumerate(assets):
-        _draw(fig.add_subplot(rows, cols, i + 1, projection="3d"), a)
+        _draw(fig.add_subplot(rows, cols, i + 1, projection="3d"), a, elev, azim)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
-    plt.close(fig)
     return path
