@@ -5,7 +5,7 @@ Importing mg_env registers the gymnasium ids (cheap: no mesh or physics work hap
 from .grasp import Grasp
 from .hands import HANDS, HandSpec, get_hand, register_hand
 from .physics import PhysicsConfig
-from .envs import env_id, register_envs
+from .envs import env_id, make_vec, register_envs
 
 register_envs()
 
@@ -18,5 +18,5 @@ def __getattr__(name: str):
     raise AttributeError(name)
 
 __all__ = ["Grasp", "HANDS", "HandSpec", "MultiGraspEnv", "PhysicsConfig", "env_id", "get_hand",
-           "register_envs", "register_hand"]
+           "make_vec", "register_envs", "register_hand"]
 __version__ = "0.1.0"

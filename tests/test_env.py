@@ -179,3 +179,19 @@ def test_grasp_vector_and_matrix_roundtrip():
         np.testing.assert_allclose(g.to_vector(), v.astype(np.float32))
         g2 = Grasp.from_matrix(hand, g.to_matrix(), g.joints)
         np.testing.assert_allclose(g2.to_matrix(), g.to_matrix(), atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_env_evaluates_every_step(mode):
+    """Several CPU scenes side by side: each step evaluates the batch of grasps it is given."""
+    obj, g = GOOD["panda"]
+    venv = mg_env.make_vec(mg_env.env_id("panda", obj), num_envs=2, vectorization_mode=mode)
+    try:
+        obs, _ = venv.reset(seed=0)
+        assert obs["points"].shape == (2, 8192, 3) and tuple(obs["object"]) == (obj, obj)
+        batch = np.stack([g.to_vector(), far_away(g).to_vector()])
+        for _ in range(2):
+            _, reward, terminated, _, _ = venv.step(batch)
+            assert reward.tolist() == [1.0, 0.0] and terminated.all()
+    finally:
+        venv.close()

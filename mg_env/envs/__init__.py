@@ -42,4 +42,18 @@ def register_envs(hands=None, objects=None) -> list[str]:
     return ids
 
 
-__all__ = ["MultiGraspEnv", "PROTOCOLS", "env_id", "register_envs"]
+def make_vec(id: str, num_envs: int, vectorization_mode: str = "async", **kwargs) -> gym.vector.VectorEnv:
+    """`num_envs` copies of an mg_env env, one CPU PhysX scene per process (async) or in-process (sync).
+
+    Settings that one-step grasp episodes need: the reset after a grasp happens in the same step
+    (SAME_STEP autoreset, so every `step` evaluates the grasps it is given), and observations are
+    sent by pickling (gymnasium's shared memory cannot carry the text fields).
+    """
+    vector_kwargs = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    if vectorization_mode == "async":
+        vector_kwargs["shared_memory"] = False
+    return gym.make_vec(id, num_envs=num_envs, vectorization_mode=vectorization_mode,
+                        vector_kwargs=vector_kwargs, **kwargs)
+
+
+__all__ = ["make_vec", "MultiGraspEnv", "PROTOCOLS", "env_id", "register_envs"]
