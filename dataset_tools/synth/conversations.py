@@ -24,6 +24,7 @@ from .phrasings import load_phrasings
 LEVELS = ("low", "mid", "high")
 TYPES = ("single", "mix", "cross_hand")
 POINT_TOKEN = "<point>"
+_ARTICLE = re.compile(r"\b([Aa]) ([AEIOU])")
 _ANSWER_RE = re.compile(r"<hand:([a-z0-9_]+)>\s*<grasp>([^<]*)</grasp>")
 
 
@@ -85,7 +86,7 @@ class ConversationMaker:
 
     def _fill(self, rng, key: str, **slots) -> str:
         tpl = self.t[key][int(rng.integers(len(self.t[key])))]
-        return tpl.format(**slots)
+        return _ARTICLE.sub(lambda m: m.group(1) + "n " + m.group(2), tpl.format(**slots))
 
     def levels_for(self, row: dict) -> list[str]:
         return ["low", "mid", "high"] if main_part(row) else ["low"]

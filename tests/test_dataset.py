@@ -1,0 +1,145 @@
+"""Dataset files, conversations and the build CLI (resume, workers, Ray, determinism)."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from mg_env.hands import get_hand
+from mg_env.objects import load_asset
+
+from dataset_tools import build as B
+from dataset_tools.synth.conversations import (LEVELS, TYPES, canonical, grasp_placeholder, make_conversations,
+                                               parse_answer)
+from dataset_tools.synth.dataset import load_dataset, read_rows
+from dataset_tools.synth.phrasings import load_phrasings
+
+FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
+
+
+def test_placeholder_roundtrip_exact():
+    rng = np.random.default_rng(0)
+    for hand in ("allegro", "shadow", "panda"):
+        v = canonical(rng.uniform(-1, 1, get_hand(hand).grasp_dim))
+        (h, w), = parse_answer("Sure. " + grasp_placeholder(hand, v) + " ok")
+        assert h == hand and np.array_equal(w, v)
+    with pytest.raises(ValueError):
+        parse_answer("<hand:panda> <grasp>0.1 0.2</grasp>")
+
+
+def test_phrasing_table_extensible(tmp_path, monkeypatch):
+    base = load_phrasings()
+    assert len(base["grasp_low"]) >= 10 and len(base["grasp_high"]) >= 8
+    extra = tmp_path / "mine.json"
+    extra.write_text(json.dumps({"grasp_low": ["Grab that {object} with the {hand}, please."]}))
+    monkeypatch.setenv("MG_PHRASINGS", str(extra))
+    assert len(load_phrasings()["grasp_low"]) == len(base["grasp_low"]) + 1
+    extra.write_text(json.dumps({"grasp_low": ["Grab the {colour} {object}."]}))
+    with pytest.raises(ValueError, match="colour"):
+        load_phrasings()
+
+
+def test_fixture_loader_typed_records():
+    ds = load_dataset(FIXTURE)
+    assert {g.hand for g in ds.grasps} == {"allegro", "shadow", "panda"}
+    assert {g.object_id for g in ds.grasps} == {"cube_6cm", "mug_000"}
+    for g in ds.grasps:
+        assert g.grasp.to_vector().shape == (get_hand(g.hand).grasp_dim,)
+        assert isinstance(g.contact_fingers, dict) and isinstance(g.contact_text_detailed, str)
+        assert g.max_penetration <= 0.003 and g.lift_height > 0.1
+    for hand, b in ds.bounds.items():
+        assert len(b["lower"]) == len(b["upper"]) == get_hand(hand).grasp_dim
+        assert all(lo <= hi for lo, hi in zip(b["lower"], b["upper"]))
+    assert (FIXTURE / "README.md").read_text().count("| allegro |") == 1
+    assert ds.stats["n_conversations"] == len(ds.conversations)
+    assert sum(p.stat().st_size for p in FIXTURE.rglob("*") if p.is_file()) < 1_000_000
+
+
+def test_conversations_parse_back_and_name_real_parts():
+    ds = load_dataset(FIXTURE)
+    per_grasp = {}
+    for c in ds.conversations:
+        assert c.type in TYPES and c.level in LEVELS
+        per_grasp[c.grasp_ids[0]] = per_grasp.get(c.grasp_ids[0], 0) + 1
+        answers = [t["value"] for t in c.conversations if t["from"] == "gpt"]
+        parsed = [p for a in answers for p in parse_answer(a)]
+        assert len(parsed) == len(c.grasp_ids)
+        for (hand, v), gid in zip(parsed, c.grasp_ids):
+            rec = ds.grasp(gid)
+            assert hand == rec.hand and np.array_equal(v, rec.vector)
+        parts = set(load_asset(c.object_id).part_names)
+        assert set(c.parts_mentioned) <= parts
+        assert c.conversations[0]["value"].startswith("<point>\n")
+    assert all(5 <= n <= 10 for n in per_grasp.values()) and len(per_grasp) == len(ds.grasps)
+    # texts name only parts of their object: any known part name of another category is absent
+    from mg_env.objects.categories import CATEGORIES
+
+    all_parts = {p for cat in CATEGORIES.values() for p in cat.parts}
+    for c in ds.conversations:
+        own = set(load_asset(c.object_id).part_names)
+        text = " ".join(t["value"] for t in c.conversations if t["from"] == "human" or "<grasp>" not in t["value"])
+        for p in all_parts - own:
+            assert f" {p.replace('_', ' ')} " not in f" {text} ".replace(".", " ").replace(",", " ").replace(":", " ")
+
+
+def test_conversations_deterministic_and_rewrite_hook():
+    rows = read_rows(FIXTURE / "grasps.parquet")
+    parts = {o: load_asset(o).part_names for o in {r["object_id"] for r in rows}}
+    a = make_conversations(rows, parts, seed=3)
+    assert a == make_conversations(rows, parts, seed=3)
+    c = make_conversations(rows[:1], parts, seed=3, rewrite=lambda text, ctx: text.upper())
+    humans = [t["value"].removeprefix("<point>\n") for conv in c for t in conv["conversations"] if t["from"] == "human"]
+    assert humans and all(h == h.upper() for h in humans)
+    assert all("<grasp>" in t["value"] for conv in c for t in conv["conversations"] if t["from"] == "gpt"
+               and "<grasp>" in t["value"])
+
+
+PARAMS = {"batch": 8, "steps": 30, "max_rounds": 1}
+OBJS = ["cube_6cm", "cylinder_6x12cm"]
+HANDS = ["allegro", "panda"]
+
+
+def _read(d):
+    rows = pq.read_table(d / "grasps.parquet").to_pylist()
+    return rows, (d / "conversations.jsonl").read_text()
+
+
+@pytest.mark.slow
+def test_interrupted_build_resumes_to_same_result(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    sa = B.build(HANDS, OBJS, 1, a, seed=5, params=PARAMS, progress=False)
+    assert sa is not None and sa["n_grasps"] >= 2
+    assert B.build(HANDS, OBJS, 1, b, seed=5, params=PARAMS, max_shards=1, progress=False) is None
+    done = sorted(p.name for p in (b / "shards").glob("*.json"))
+    assert len(done) == 1 and not (b / "grasps.parquet").exists()
+    mtime = (b / "shards" / done[0]).stat().st_mtime_ns
+    # a crash mid-write leaves at most a temp file, never a half shard: simulate one
+    (b / "shards" / "cylinder_6x12cm__panda.parquet.xyz.tmp").write_bytes(b"partial")
+    sb = B.build(HANDS, OBJS, 1, b, seed=5, params=PARAMS, workers=2, progress=False)
+    assert sb is not None
+    assert (b / "shards" / done[0]).stat().st_mtime_ns == mtime  # finished shard not redone
+    assert _read(a) == _read(b)
+    assert sa["per_hand"] == sb["per_hand"]
+
+
+@pytest.mark.slow
+def test_ray_build_matches_local(tmp_path):
+    ray = pytest.importorskip("ray")
+    a, b = tmp_path / "a", tmp_path / "b"
+    objs, hands = ["cube_6cm"], ["panda"]
+    B.build(hands, objs, 2, a, seed=1, params=PARAMS, progress=False)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        B.build(hands, objs, 2, b, seed=1, params=PARAMS, use_ray=True, progress=False)
+    finally:
+        ray.shutdown()
+    assert _read(a) == _read(b)
+
+
+def test_cli_runs_panda_shard(tmp_path):
+    out = tmp_path / "cli"
+    assert B.main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "1", "--out", str(out)]) == 0
+    rows = read_rows(out / "grasps.parquet")
+    assert len(rows) == 1 and rows[0]["split"] == "train" and rows[0]["hand"] == "panda"
