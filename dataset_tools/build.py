@@ -124,11 +124,17 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
 
 
 def choose_objects(n: int, seed: int) -> list[str]:
-    from mg_env.objects import list_objects
+    """`n` library objects, spread evenly over all categories (round robin, seeded order in each)."""
+    from mg_env.objects import list_categories, list_objects
 
-    ids = list_objects()
     rng = np.random.default_rng(seed)
-    return sorted(rng.choice(ids, size=min(n, len(ids)), replace=False).tolist())
+    pools = [list(rng.permutation(list_objects(category=c))) for c in list_categories()]
+    chosen: list[str] = []
+    while len(chosen) < n and any(pools):
+        for pool in pools:
+            if pool and len(chosen) < n:
+                chosen.append(str(pool.pop(0)))
+    return sorted(chosen)
 
 
 def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None) -> dict:

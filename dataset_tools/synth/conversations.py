@@ -118,7 +118,8 @@ class ConversationMaker:
         if kind == "mix":
             obj = _pretty(row["category"])
             names = [_pretty(p) for p in part_names]
-            d_a = self._fill(rng, "describe_a", object=obj, parts=_and(names),
+            with_articles = [("an " if n[0] in "aeiou" else "a ") + n for n in names]
+            d_a = self._fill(rng, "describe_a", object=obj, parts=_and(with_articles),
                              n_parts=f"{len(names)} part" + ("s" if len(names) != 1 else ""))
             turns.append((self._fill(rng, "describe_q"), d_a))
             mentioned += list(part_names)
