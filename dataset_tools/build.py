@@ -42,7 +42,8 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
 
     from mg_env.objects import load_asset, split_of
     from dataset_tools.synth.annotate import annotate
-    from dataset_tools.synth.dataset import atomic_write_json, write_parquet
+    from mg_env.cache import atomic_write_json
+    from dataset_tools.synth.dataset import write_parquet
     from dataset_tools.synth.filter import PhysicsFilter
 
     p = {**default_params(), **(params or {})}
@@ -140,7 +141,8 @@ def choose_objects(n: int, seed: int) -> list[str]:
 def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None) -> dict:
     from mg_env.objects import load_asset
     from dataset_tools.synth.conversations import make_conversations
-    from dataset_tools.synth.dataset import atomic_write_bytes, atomic_write_json, grasp_bounds, read_rows, write_parquet
+    from mg_env.cache import atomic_write_bytes, atomic_write_json
+    from dataset_tools.synth.dataset import grasp_bounds, read_rows, write_parquet
 
     rows, shard_stats = [], []
     for o in objects:

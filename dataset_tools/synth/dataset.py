@@ -11,8 +11,6 @@ Layout of a dataset folder:
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mg_env.cache import atomic_write_bytes
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
@@ -33,26 +32,6 @@ GRASP_SCHEMA = pa.schema([
     ("contacts", pa.string()),  # JSON of mg_env.metrics ContactRecord
     ("contact_text_detailed", pa.string()), ("contact_text_general", pa.string()),
 ])
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
 
 
 def rows_to_table(rows: list[dict]) -> pa.Table:

@@ -16,7 +16,7 @@ from mg_env.grasp import Grasp
 MAX_PENETRATION = 0.003  # m
 DECIMALS = 5  # 0.01 mm / 1e-5 rad
 INFO_KEYS = ("success", "lift_height", "drift", "max_penetration", "n_contacts", "fingers_in_contact",
-             "contact_links", "clipped_joints", "wall_time")
+             "contact_links", "clipped_joints")
 
 
 def rounded(g: Grasp) -> Grasp:

@@ -1,0 +1,60 @@
+"""Re-simulate a sample of a dataset's grasps in fresh envs: filtered grasps must still lift.
+
+    python -m dataset_tools.recheck DIR [--per-hand 20] [--seed 0]
+
+Each sampled grasp goes through `env.step` in a new `MultiGraspEnv` (a fresh SAPIEN scene, as a
+user would load it). Anything below 100% means a grasp that passed the filter does not pass again:
+a determinism bug. Writes DIR/recheck.json and prints a table.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from mg_env.cache import atomic_write_json
+from mg_env.envs.grasp_env import MultiGraspEnv
+from dataset_tools.synth.dataset import load_dataset
+
+
+def recheck(root: str | Path, per_hand: int = 20, seed: int = 0) -> dict:
+    ds = load_dataset(root)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for hand in sorted({g.hand for g in ds.grasps}):
+        pool = ds.select(hand=hand)
+        sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(per_hand, len(pool)), replace=False))]
+        failures = []
+        for rec in tqdm(sample, desc=f"recheck {hand}"):
+            env = MultiGraspEnv(hand=hand, objects=[rec.object_id], metrics=None)
+            env.reset(seed=0)
+            _, reward, _, _, info = env.step(rec.grasp)
+            env.close()
+            if reward != 1.0:
+                failures.append({"grasp_id": rec.grasp_id, "lift_height": info["lift_height"],
+                                 "drift": info["drift"], "max_penetration": info["max_penetration"]})
+        out[hand] = {"n": len(sample), "success": (len(sample) - len(failures)) / max(1, len(sample)),
+                     "failures": failures}
+    atomic_write_json(Path(root) / "recheck.json", out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m dataset_tools.recheck", description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path)
+    ap.add_argument("--per-hand", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    res = recheck(a.root, a.per_hand, a.seed)
+    print(f"{'hand':8s} {'sample':>6s} {'success':>8s}")
+    for hand, r in res.items():
+        print(f"{hand:8s} {r['n']:6d} {r['success']:8.2f}")
+    print(json.dumps({h: [f["grasp_id"] for f in r["failures"]] for h, r in res.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
