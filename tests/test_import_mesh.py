@@ -8,13 +8,7 @@ from dataset_tools.import_mesh import import_mesh, main
 from mg_env.objects import parts as P
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("MG_ENV_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("MG_ENV_LIBRARY", str(tmp_path / "library"))
-    O.load_asset.cache_clear()
-    yield
-    O.load_asset.cache_clear()
+pytestmark = pytest.mark.usefixtures("isolated_library")
 
 
 def _mug_parts_mm(folder):

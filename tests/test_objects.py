@@ -10,14 +10,7 @@ from mg_env.objects.categories import CATEGORIES, sample_params
 from mg_env.objects.procedural import generate
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    """Fresh cache and empty user library per test, and no stale in-process assets."""
-    monkeypatch.setenv("MG_ENV_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("MG_ENV_LIBRARY", str(tmp_path / "library"))
-    O.load_asset.cache_clear()
-    yield
-    O.load_asset.cache_clear()
+pytestmark = pytest.mark.usefixtures("isolated_library")
 
 
 def test_at_least_12_categories_and_300_objects():
