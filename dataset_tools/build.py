@@ -63,7 +63,8 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
         from dataset_tools.synth.optimizer import DexOptimizer, OptimConfig
         from mg_env.grasp import Grasp
 
-        opt = DexOptimizer(hand, OptimConfig(batch=p["batch"], steps=p["steps"]), device="cpu")
+        # CUDA when present (`device=None`), else CPU; results are deterministic per device.
+        opt = DexOptimizer(hand, OptimConfig(batch=p["batch"], steps=p["steps"]), device=p.get("device"))
         for _ in range(p["max_rounds"]):
             if len(kept) >= k or filt.n_tested >= max_tests:
                 break
