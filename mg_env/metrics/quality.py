@@ -97,8 +97,12 @@ def grasp_contacts(ph: PosedHand, asset, hand_sd: np.ndarray | None = None):
     split = np.cumsum([len(g) for g in groups])[:-1]
     P = np.stack([c.mean(0) for c in np.split(cp, split)])
     N = np.stack([n.mean(0) for n in np.split(cn, split)])
-    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-    refs = np.stack([ph.poses[l][:3, :2].T for l in links])
+    norm = np.linalg.norm(N, axis=1)
+    # A link whose tied points face opposite sides of a thin part has no defined normal: drop it.
+    ok = norm > 1e-6
+    links = [l for l, k in zip(links, ok) if k]
+    P, N = P[ok], N[ok] / norm[ok, None]
+    refs = np.stack([ph.poses[l][:3, :2].T for l in links]) if links else np.zeros((0, 2, 3))
     return links, P, N, refs
 
 
