@@ -33,7 +33,9 @@ def shard_seed(seed: int, object_id: str, hand: str) -> int:
 
 
 def default_params() -> dict:
-    return {"batch": 64, "steps": 300, "max_rounds": 2, "panda_candidates_factor": 3, "max_tests_factor": 6}
+    """Per-shard budgets. Panda: 10 K antipodal candidates (sampling is cheap: bench/synth.py measured
+    1.5 s for 18 candidates; on large objects most fail in physics); at most 6 K physics tests per shard."""
+    return {"batch": 64, "steps": 300, "max_rounds": 2, "panda_candidates_factor": 10, "max_tests_factor": 6}
 
 
 def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: dict | None = None) -> dict:
@@ -259,11 +261,17 @@ def main(argv=None) -> int:
     ap.add_argument("--max-shards", type=int, default=None, help="stop after this many new shards")
     ap.add_argument("--batch", type=int, default=default_params()["batch"])
     ap.add_argument("--steps", type=int, default=default_params()["steps"])
+    ap.add_argument("--panda-candidates-factor", type=int, default=default_params()["panda_candidates_factor"],
+                    help="antipodal candidates per wanted Panda grasp")
+    ap.add_argument("--max-tests-factor", type=int, default=default_params()["max_tests_factor"],
+                    help="physics tests per wanted grasp, at most")
     ap.add_argument("--llm-rewrite", default=None, help="module:function rewriting human turns (off by default)")
     a = ap.parse_args(argv)
     objects = a.object_ids or choose_objects(a.objects, a.seed)
     stats = build(a.hands, objects, a.grasps_per_object, a.out, seed=a.seed, workers=a.workers, use_ray=a.ray,
-                  max_shards=a.max_shards, params={"batch": a.batch, "steps": a.steps},
+                  max_shards=a.max_shards,
+                  params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
+                          "max_tests_factor": a.max_tests_factor},
                   rewrite=_load_hook(a.llm_rewrite))
     if stats:
         print(json.dumps(stats["per_hand"], indent=1))
