@@ -170,3 +170,18 @@ def test_contact_texts_hand_forms():
     rec = ContactRecord("mug", True, fingers={"left": ["body", "handle"], "right": ["body"]}, palm=["body"])
     assert contact_text_detailed(rec) == "Both fingers touch the mug's body; the left finger touches the handle; the palm touches the body."
     assert contact_text_general(rec) is None
+
+
+def test_signed_distance_sign_is_robust_where_one_ray_fails():
+    """open3d's one-ray parity called this point, 4.9 cm below a frying pan, 4.9 cm inside."""
+    from mg_env.metrics import object_query
+    from mg_env.objects import load_asset
+
+    asset = load_asset("frying_pan_024")
+    q = object_query(asset)
+    assert q.signed_distance(np.array([[-0.05326499, -0.06676325, -0.06775502]]))[0] > 0.04
+    lo, hi = asset.mesh.bounds
+    grid = np.stack(np.meshgrid(*[np.linspace(lo[i] - 0.01, hi[i] + 0.01, 24) for i in range(3)],
+                                indexing="ij"), -1).reshape(-1, 3)
+    inside = q.signed_distance(grid) < 0
+    assert inside.any() and (inside == asset.mesh.contains(grid)).all()

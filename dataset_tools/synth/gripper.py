@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.hands.surface import hand_points
+from mg_env.metrics import object_query
 from mg_env.physics import PhysicsConfig
 
 CONE = np.deg2rad(20.0)
@@ -39,26 +40,11 @@ class AntipodalSampler:
         self.spec = get_hand("panda")
         self.hp = hand_points(self.spec)
         self.pregrasp = (physics or PhysicsConfig()).pregrasp_distance
-        self._scenes = {}
-
-    def _scene(self, asset):
-        import open3d as o3d
-
-        if asset.object_id not in self._scenes:
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(np.asarray(asset.mesh.vertices, dtype=np.float32)),
-                                o3d.core.Tensor(np.asarray(asset.mesh.faces, dtype=np.uint32)))
-            self._scenes[asset.object_id] = scene
-        return self._scenes[asset.object_id]
 
     def _hand_points(self, T: np.ndarray, width: float) -> np.ndarray:
-        tree = self.spec.tree
-        poses = tree.link_poses(dict(zip(tree.active_joint_names, self.spec.tree_qpos([width]))), root_pose=T)
-        return self.hp.posed(poses)
+        return self.hp.posed(self.spec.link_poses(T, [width]))
 
-    def _collision_free(self, scene, T: np.ndarray, width: float) -> bool:
-        import open3d as o3d
-
+    def _collision_free(self, query, T: np.ndarray, width: float) -> bool:
         approach = T[:3, 2]
         clouds = []
         for s in np.linspace(1.0, 0.0, N_APPROACH):
@@ -66,16 +52,17 @@ class AntipodalSampler:
             Ts[:3, 3] -= approach * self.pregrasp * s
             clouds.append(self._hand_points(Ts, MAX_WIDTH))
         pts = np.concatenate(clouds).astype(np.float32)
-        sd = scene.compute_signed_distance(o3d.core.Tensor(pts)).numpy()
+        sd = query.signed_distance(pts)
         if sd.min() < -COLLISION_TOL:
             return False
-        sd = scene.compute_signed_distance(o3d.core.Tensor(self._hand_points(T, width).astype(np.float32))).numpy()
+        sd = query.signed_distance(self._hand_points(T, width))
         return bool(sd.min() >= -PAD_TOL)
 
     def sample(self, asset, n: int, rng: np.random.Generator, max_tries: int | None = None) -> list[Grasp]:
         import open3d as o3d
 
-        scene = self._scene(asset)
+        query = object_query(asset)
+        scene = query.scene
         pc = asset.point_cloud(2048, seed=0)
         tri_n = np.asarray(asset.mesh.face_normals)
         out: list[Grasp] = []
@@ -116,7 +103,7 @@ class AntipodalSampler:
                     T[:3, :3] = np.column_stack([x, y, z])
                     T[:3, 3] = centre - z * rng.uniform(*DEPTH)
                     w = min(MAX_WIDTH, width + WIDTH_MARGIN)
-                    if self._collision_free(scene, T, w):
+                    if self._collision_free(query, T, w):
                         out.append(Grasp("panda", T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec(), [w]))
                         break
         return out

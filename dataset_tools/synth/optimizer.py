@@ -38,6 +38,7 @@ import trimesh
 from mg_env.hands import HandSpec, get_hand
 from mg_env.hands.fk import TorchHand, axis_angle_to_matrix
 from mg_env.hands.surface import geom_mesh
+from mg_env.metrics import object_query
 
 from .contacts import load_candidates
 
@@ -178,13 +179,12 @@ class ObjectField:
     """Object SDF (outside > 0) and outward normals on a regular grid, trilinearly interpolated.
 
     The grid (GRID_RES^3 over the bounding box + GRID_MARGIN) is filled once per object with
-    open3d's exact signed distance (needs a watertight mesh); normals are the normalised grid
+    the metrics' signed distance (open3d's exact distance, sign by a 3-ray vote; needs a watertight
+    mesh); normals are the normalised grid
     gradient. Outside the grid the distance to the grid box is added. Differentiable in x.
     """
 
     def __init__(self, asset, n_pen: int, device, dtype, seed: int = 0, res: int = 0):
-        import open3d as o3d
-
         res = res or GRID_RES
         mesh = asset.mesh
         lo = mesh.bounds[0] - GRID_MARGIN
@@ -192,10 +192,7 @@ class ObjectField:
         axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
         Z, Y, X = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
         q = np.stack([X, Y, Z], -1).reshape(-1, 3).astype(np.float32)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                            o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-        sdf = scene.compute_signed_distance(o3d.core.Tensor(q)).numpy().reshape(res, res, res)
+        sdf = object_query(asset).signed_distance(q).reshape(res, res, res)
         gz, gy, gx = np.gradient(sdf, axes[2], axes[1], axes[0])
         nrm = np.stack([gx, gy, gz], 0)
         nrm /= np.linalg.norm(nrm, axis=0, keepdims=True) + 1e-9

@@ -13,6 +13,11 @@ import numpy as np
 from ..hands import HandSpec, get_hand
 from ..hands.surface import hand_points
 
+# Inside/outside votes: three generic (not axis-aligned, not coplanar) unit ray directions.
+_RAY_DIRECTIONS = np.array([[0.5377, 0.8150, 0.2160], [-0.6283, 0.3138, 0.7118], [0.2462, -0.6918, 0.6789]],
+                           dtype=np.float32)
+_RAY_DIRECTIONS /= np.linalg.norm(_RAY_DIRECTIONS, axis=1, keepdims=True)
+
 # Object points used to measure how deep the object enters the hand (Asset.point_cloud(n)).
 N_OBJECT_POINTS = 8192
 
@@ -82,11 +87,22 @@ class ObjectQuery:
         self.points = np.asarray(pc.points, dtype=np.float64)
 
     def signed_distance(self, pts: np.ndarray) -> np.ndarray:
-        """(N,) metres, negative inside (mesh must be watertight)."""
+        """(N,) metres, negative inside (mesh must be watertight).
+
+        open3d's own `compute_signed_distance` decides inside/outside from the parity of ONE ray,
+        which is wrong when that ray grazes an edge or a vertex (seen here: a point 4.9 cm below a
+        frying pan reported 4.9 cm inside). The sign here is a majority vote of three rays in
+        fixed, generic directions; the distance is open3d's exact unsigned distance.
+        """
         if len(pts) == 0:
             return np.zeros(0)
-        t = self._o3c.Tensor(np.ascontiguousarray(pts, dtype=np.float32))
-        return self.scene.compute_signed_distance(t).numpy().astype(np.float64)
+        p = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 3)
+        dist = self.scene.compute_distance(self._o3c.Tensor(p)).numpy().astype(np.float64)
+        votes = np.zeros(len(p), dtype=np.int64)
+        for d in _RAY_DIRECTIONS:
+            rays = np.concatenate([p, np.broadcast_to(d, p.shape)], axis=1).astype(np.float32)
+            votes += self.scene.count_intersections(self._o3c.Tensor(rays)).numpy().astype(np.int64) % 2
+        return np.where(votes >= 2, -dist, dist)
 
     def closest(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(closest surface points, outward face normals, face ids) for each point."""
