@@ -127,6 +127,27 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     return stats
 
 
+def reannotate(out: str | Path) -> int:
+    """Recompute the annotation columns (metrics, contacts, texts) of every finished shard in place.
+
+    For when the metrics change after a build: the physics verdicts (which grasps were kept) stay,
+    only what `annotate` derives from a grasp is redone. Returns the number of grasps re-annotated.
+    """
+    from mg_env.grasp import Grasp
+    from mg_env.objects import load_asset
+    from dataset_tools.synth.annotate import annotate
+    from dataset_tools.synth.dataset import read_rows, write_parquet
+
+    n = 0
+    for path in sorted((Path(out) / "shards").glob("*.parquet")):
+        rows = read_rows(path)
+        for r in rows:
+            r.update(annotate(Grasp.from_vector(r["hand"], r["grasp"]), load_asset(r["object_id"])))
+        write_parquet(path, rows)
+        n += len(rows)
+    return n
+
+
 def choose_objects(n: int, seed: int) -> list[str]:
     """`n` library objects, spread evenly over all categories (round robin, seeded order in each)."""
     from mg_env.objects import list_categories, list_objects
@@ -206,7 +227,7 @@ def _load_hook(spec: str | None):
 
 
 def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=None, params=None,
-          progress=True, rewrite=None) -> dict | None:
+          progress=True, rewrite=None, reannotate_shards=False) -> dict | None:
     from tqdm import tqdm
 
     out = Path(out)
@@ -245,6 +266,8 @@ def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=N
     if missing:
         print(f"{len(missing)} of {len(jobs)} shards not finished; rerun the same command to resume", file=sys.stderr)
         return None
+    if reannotate_shards:
+        print(f"re-annotated {reannotate(out)} grasps", file=sys.stderr)
     return finalize(out, objects, hands, seed, rewrite=rewrite)
 
 
@@ -265,6 +288,8 @@ def main(argv=None) -> int:
                     help="antipodal candidates per wanted Panda grasp")
     ap.add_argument("--max-tests-factor", type=int, default=default_params()["max_tests_factor"],
                     help="physics tests per wanted grasp, at most")
+    ap.add_argument("--reannotate", action="store_true",
+                    help="recompute metrics / contacts / texts of finished shards before writing the dataset")
     ap.add_argument("--llm-rewrite", default=None, help="module:function rewriting human turns (off by default)")
     a = ap.parse_args(argv)
     objects = a.object_ids or choose_objects(a.objects, a.seed)
@@ -272,7 +297,7 @@ def main(argv=None) -> int:
                   max_shards=a.max_shards,
                   params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
                           "max_tests_factor": a.max_tests_factor},
-                  rewrite=_load_hook(a.llm_rewrite))
+                  rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate)
     if stats:
         print(json.dumps(stats["per_hand"], indent=1))
     return 0
