@@ -39,8 +39,8 @@ def main() -> None:
         _, reward, _, _, info = env.step(grasp)
         rows.append((hand, obj, label, "yes" if reward else "no", f"{info['lift_height'] * 100:6.1f}",
                      f"{info['max_penetration'] * 100:5.2f}", str(info["n_contacts"]),
-                     ",".join(info["fingers_in_contact"]) or "-"))
-    header = ("hand", "object", "grasp", "success", "lift (cm)", "pen (cm)", "contacts", "fingers")
+                     ",".join(info["fingers_in_contact"]) or "-", info["failure"] or "-"))
+    header = ("hand", "object", "grasp", "success", "lift (cm)", "pen (cm)", "contacts", "fingers", "why not")
     widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
     line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
     print(line(header))

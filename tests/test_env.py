@@ -38,6 +38,7 @@ def test_good_grasp_lifts(hand):
     _, reward, terminated, truncated, info = env.step(g)
     assert terminated and not truncated
     assert reward == 1.0, info
+    assert info["failure"] == ""
     assert info["lift_height"] > 0.15 and info["drift"] < 0.02
     assert info["n_contacts"] >= 2 and len(info["fingers_in_contact"]) >= 2
     # the vector form is the same action
@@ -55,8 +56,9 @@ def test_bad_grasps_fail(hand, spoil):
     assert reward == 0.0 and not info["success"], info
     if spoil is far_away:
         assert info["n_contacts"] == 0 and info["lift_height"] < 0.01
+        assert info["failure"] == "no hand contact at the end"
     if spoil is wrist_inside:  # starts deep inside the object: penetration says so
-        assert info["max_penetration"] > 0.01
+        assert info["max_penetration"] > 0.01 and info["failure"].startswith("initial penetration")
 
 
 def test_six_directions_protocol():

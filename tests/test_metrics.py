@@ -183,5 +183,7 @@ def test_signed_distance_sign_is_robust_where_one_ray_fails():
     lo, hi = asset.mesh.bounds
     grid = np.stack(np.meshgrid(*[np.linspace(lo[i] - 0.01, hi[i] + 0.01, 24) for i in range(3)],
                                 indexing="ij"), -1).reshape(-1, 3)
-    inside = q.signed_distance(grid) < 0
-    assert inside.any() and (inside == asset.mesh.contains(grid)).all()
+    sd = q.signed_distance(grid)
+    clear = np.abs(sd) > 1e-3  # away from the surface, where float noise may flip either test
+    inside = sd < 0
+    assert inside[clear].any() and (inside[clear] == asset.mesh.contains(grid[clear])).all()

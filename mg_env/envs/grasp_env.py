@@ -220,7 +220,9 @@ class MultiGraspEnv(gym.Env):
             lift = float(sim.object_pose()[2, 3] - obj_z0)
             drift = float(np.linalg.norm(rel_end[:3, 3] - rel_start[:3, 3]))
             end_contacts = sim.hand_object_contacts()
-            success = lift >= ph.success_min_lift and drift <= ph.success_max_drift and len(end_contacts) > 0
+            checks = [(len(end_contacts) > 0, "no hand contact at the end"),
+                      (lift >= ph.success_min_lift, f"object rose {lift * 100:.1f} cm < {ph.success_min_lift * 100:.0f} cm"),
+                      (drift <= ph.success_max_drift, f"object slipped {drift * 100:.1f} cm in the hand")]
             info.update(lift_height=lift, drift=drift)
         else:
             state = (sim.hand.get_qpos(), sim.hand.get_qvel(), sim.object.entity_pose,
@@ -242,12 +244,18 @@ class MultiGraspEnv(gym.Env):
                 rel = np.linalg.inv(sim.link_pose(hand_link)) @ sim.object_pose()
                 drifts.append(float(np.linalg.norm(rel[:3, 3] - rel_start[:3, 3])))
             end_contacts = sim.hand_object_contacts()
-            success = max(drifts) <= ph.direction_max_drift and len(closed_contacts) > 0
+            checks = [(len(closed_contacts) > 0, "no hand contact after closing"),
+                      (max(drifts) <= ph.direction_max_drift,
+                       f"object slipped {max(drifts) * 100:.1f} cm under one of the six directions")]
             info.update(direction_drifts=drifts, drift=max(drifts), lift_height=0.0)
 
-        success = success and max_pen <= ph.success_max_penetration
+        checks.insert(0, (max_pen <= ph.success_max_penetration,
+                          f"initial penetration {max_pen * 100:.1f} cm > {ph.success_max_penetration * 100:.0f} cm"))
+        failure = next((why for ok, why in checks if not ok), "")
+        success = not failure
         info.update(
             success=bool(success),
+            failure=failure,  # "" on success, else the first failed check, in words
             max_penetration=float(max_pen),
             initial_contact_links=sorted(l for l, _, _ in initial),
             n_contacts=len(end_contacts),
