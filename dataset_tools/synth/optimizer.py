@@ -13,7 +13,8 @@ Energy (per hand of the batch), with DexGraspNet's weights (RESEARCH.md section 
 - E_spen: sum over keypoint pairs on links of different fingers of max(0, SPEN_MARGIN - dist).
 - E_joints: hinge on the joint limits.
 
-SDF_obj: open3d's exact signed distance sampled once per object on a 64^3 grid around the
+SDF_obj: the metrics' signed distance (`mg_env.metrics.object_query`: open3d's exact distance,
+sign by a 3-ray vote) sampled once per object on a 64^3 grid around the
 object (bounding box + 4 cm), trilinear interpolation with torch grid_sample (differentiable;
 no CUDA-only SDF library needed); contact normals are the normalised SDF gradient.
 
