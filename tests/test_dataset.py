@@ -1,6 +1,5 @@
 """Dataset files, conversations and the build CLI (resume, workers, Ray, determinism)."""
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np

@@ -28,7 +28,6 @@ is used when present.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -256,7 +255,7 @@ class DexOptimizer:
         return (T[..., :3, :3] @ self.cand_p[cidx][..., None])[..., 0] + T[..., :3, 3]
 
     def energy(self, g: torch.Tensor, cidx: torch.Tensor, obj: ObjectField) -> dict[str, torch.Tensor]:
-        cfg, w = self.cfg, self.cfg.weights
+        w = self.cfg.weights
         P = self.th.link_poses(g)
         x = self._contact_points(P, cidx)
         d, n = obj.sdf(x)

@@ -7,7 +7,6 @@ mesh with open3d and cached per (object, n, seed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Callable
 
 import numpy as np
