@@ -186,4 +186,12 @@ def test_signed_distance_sign_is_robust_where_one_ray_fails():
     sd = q.signed_distance(grid)
     clear = np.abs(sd) > 1e-3  # away from the surface, where float noise may flip either test
     inside = sd < 0
-    assert inside[clear].any() and (inside[clear] == asset.mesh.contains(grid[clear])).all()
+    # independent reference: the winding number (sum of signed solid angles; +-1 inside, 0 outside)
+    tri = asset.mesh.triangles[None] - grid[clear][:, None, None]  # (P, F, 3, 3)
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    num = np.einsum("pfi,pfi->pf", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("pfi,pfi->pf", a, b) * lc + np.einsum("pfi,pfi->pf", b, c) * la \
+        + np.einsum("pfi,pfi->pf", c, a) * lb
+    winding = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+    assert inside[clear].any() and (inside[clear] == (np.abs(winding) > 0.5)).all()
