@@ -1,0 +1,118 @@
+"""The one interface every grasp generator implements, and the registry that builds them by name.
+
+An agent reads exactly what the env returns (`points`, `normals`, `scale`, `hand`, `object`,
+`instruction`) and proposes ONE `Grasp` for the env's hand; `env.step(grasp)` judges it. The env's
+`hand` observation is an index into `mg_env.HANDS`; `hand_of(obs)` turns it into a name.
+
+    agent = make_agent("random", seed=0)
+    grasp = agent.act(obs)
+    grasps = agent.act_batch([obs1, obs2])
+
+New agents subclass `Agent` and register themselves with `@register_agent("name")`; their
+constructor's keyword arguments are their documented options (`--agent NAME --agent-arg k=v`).
+"""
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from mg_env.grasp import Grasp
+from mg_env.hands import HANDS, get_hand
+
+AGENTS: dict[str, type["Agent"]] = {}
+# Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
+BUILTIN_MODULES: dict[str, str] = {}
+
+
+def hand_of(obs: dict) -> str:
+    """The hand name of an env observation (its `hand` field is an index into `mg_env.HANDS`)."""
+    h = obs["hand"]
+    if isinstance(h, str):
+        return get_hand(h).name
+    names = list(HANDS)
+    i = int(np.asarray(h).reshape(-1)[0])
+    if not 0 <= i < len(names):
+        raise ValueError(f"obs['hand'] = {i} is not an index into mg_env.HANDS {names}")
+    return names[i]
+
+
+class Agent:
+    """A grasp generator. Subclasses set `name`, `hands` and implement `act`."""
+
+    name: str = "agent"
+    hands: tuple[str, ...] = ()  # hands this agent can produce grasps for; empty = every registered hand
+
+    def supports(self, hand: str) -> bool:
+        return not self.hands or hand in self.hands
+
+    def check_hand(self, hand: str) -> str:
+        hand = get_hand(hand).name
+        if not self.supports(hand):
+            raise ValueError(f"agent {self.name!r} supports hands {list(self.hands)}, not {hand!r}")
+        return hand
+
+    def act(self, obs: dict) -> Grasp:
+        raise NotImplementedError
+
+    def act_batch(self, observations: list[dict]) -> list[Grasp]:
+        """Default: one `act` per observation. Learned agents override this with one batched forward."""
+        return [self.act(o) for o in observations]
+
+    # --- saving ------------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        """Write a trained agent to the folder `path` (agents with nothing to learn need not override)."""
+        raise NotImplementedError(f"agent {self.name!r} has nothing to save")
+
+    @classmethod
+    def load(cls, path: str | Path, **kwargs) -> "Agent":
+        raise NotImplementedError(f"agent {cls.name!r} cannot be loaded from a checkpoint")
+
+
+def register_agent(name: str) -> Callable[[type[Agent]], type[Agent]]:
+    def deco(cls: type[Agent]) -> type[Agent]:
+        cls.name = name
+        AGENTS[name] = cls
+        return cls
+
+    return deco
+
+
+def available_agents() -> list[str]:
+    return sorted(set(AGENTS) | set(BUILTIN_MODULES))
+
+
+def agent_class(name: str) -> type[Agent]:
+    if name not in AGENTS and name in BUILTIN_MODULES:
+        importlib.import_module(BUILTIN_MODULES[name], package=__package__)
+    if name not in AGENTS:
+        raise ValueError(f"unknown agent {name!r}; available: {available_agents()}")
+    return AGENTS[name]
+
+
+def make_agent(name: str, checkpoint: str | Path | None = None, **kwargs) -> Agent:
+    """Build agent `name` with its keyword options, or load it from `checkpoint` (a folder)."""
+    cls = agent_class(name)
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        if not path.exists():
+            raise FileNotFoundError(f"agent {name!r}: checkpoint {str(path)!r} does not exist")
+        return cls.load(path, **kwargs)
+    return cls(**kwargs)
+
+
+def parse_agent_args(pairs: list[str] | None) -> dict:
+    """`["k=v", ...]` from the command line -> kwargs (values parsed as JSON when they parse)."""
+    out = {}
+    for p in pairs or []:
+        if "=" not in p:
+            raise ValueError(f"--agent-arg {p!r} must look like key=value")
+        k, v = p.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
