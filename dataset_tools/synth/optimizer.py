@@ -1,6 +1,6 @@
 """DexGraspNet-style grasp optimisation for dexterous hands (Allegro, Shadow), batched torch.
 
-Energy (per hand of the batch), with DexGraspNet's weights (RESEARCH.md section 2):
+Energy (per hand of the batch), with DexGraspNet's weights (Wang et al., ICRA 2023, arXiv:2210.02697; github.com/PKU-EPIC/DexGraspNet):
 
     E = E_fc + W_DIS * E_dis + W_PEN * E_pen + W_SPEN * E_spen + W_JOINTS * E_joints
 

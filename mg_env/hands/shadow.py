@@ -7,7 +7,8 @@
   DexGraspNet and the paper's 22-DoF vector, mg_env treats J0 as an independent joint; the
   tendon is not imported.
 - Self-collision is off: the MJCF relies on contype/conaffinity bits that PhysX does not have,
-  and with self-collision on the fingers fight (RESEARCH.md section 4).
+  and with self-collision on the fingers fight (tried with SAPIEN 3.0 CPU PhysX: joint errors of
+  about 4 rad).
 - Collision geometry: the MJCF's capsules and boxes (its meshes are visual only).
 """
 from .kinematics import load_mjcf

@@ -13,7 +13,8 @@ import numpy as np
 import trimesh
 
 N_POINTS = 8192
-DEFAULT_DENSITY = 500.0  # kg/m^3: DexGraspNet's object density (RESEARCH.md section 3)
+DEFAULT_DENSITY = 500.0  # kg/m^3: DexGraspNet's object density (its Isaac Gym check,
+# github.com/PKU-EPIC/DexGraspNet grasp_generation/utils/isaac_validator.py; arXiv:2210.02697)
 
 
 @dataclass
