@@ -25,7 +25,14 @@ from mg_env.hands import HANDS, get_hand
 
 AGENTS: dict[str, type["Agent"]] = {}
 # Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
-BUILTIN_MODULES: dict[str, str] = {}
+BUILTIN_MODULES: dict[str, str] = {
+    "random": ".random_agent",
+    "retrieval": ".retrieval",
+    "synthesis": ".synthesis",
+    "cvae": ".cvae",
+    "oracle": ".oracle",
+    "far": ".oracle",
+}
 
 
 def hand_of(obs: dict) -> str:
@@ -45,6 +52,16 @@ class Agent:
 
     name: str = "agent"
     hands: tuple[str, ...] = ()  # hands this agent can produce grasps for; empty = every registered hand
+    # True only for diagnostic agents (the oracle): the evaluation then adds the sample's ground-truth
+    # grasp vector to obs as obs["ground_truth"]. No other agent ever sees it.
+    needs_ground_truth: bool = False
+    rng: np.random.Generator = np.random.default_rng(0)
+
+    def seed(self, seed: int) -> None:
+        """Reset the agent's random stream. The evaluation calls this before every sample with a
+        seed derived from (run seed, sample id), so that a grasp depends only on its sample: equal
+        seeds give equal grasps, whatever the order or a resumed run."""
+        self.rng = np.random.default_rng(seed)
 
     def supports(self, hand: str) -> bool:
         return not self.hands or hand in self.hands
