@@ -79,6 +79,10 @@ class Agent:
         """Default: one `act` per observation. Learned agents override this with one batched forward."""
         return [self.act(o) for o in observations]
 
+    def stats(self) -> dict:
+        """Agent-specific figures for the report (e.g. generation CPU time); none by default."""
+        return {}
+
     # --- saving ------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
         """Write a trained agent to the folder `path` (agents with nothing to learn need not override)."""

@@ -54,6 +54,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--protocol", default="lift", help="env protocol (the default is the honest test)")
     p.add_argument("--name", default=None, help="row name in the tables (default: the agent name)")
     p.add_argument("--out", required=True, help="output folder (resumable)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -169,13 +170,19 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
             env.close()
     ids = {s.id for s in samples}
     records = [r for r in read_records(path) if r["id"] in ids]
-    summary = summarise(records, name, meta={"seed": seed, "protocol": protocol, **(config or {})})
+    meta = {"seed": seed, "protocol": protocol, **(config or {}),
+            "agent_stats": agent.stats(),  # of this invocation only (a resumed run counts its own part)
+            "n_invalid_clipped": sum(bool(r["clipped_joints"]) for r in records)}
+    summary = summarise(records, name, meta=meta)
     write_outputs(summary, out)
     return summary
 
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(a.threads)
     for h in a.hands:
         get_hand(h)  # unknown hand names: a clear ValueError before anything loads
     kwargs = parse_agent_args(a.agent_arg)

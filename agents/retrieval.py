@@ -1,0 +1,144 @@
+"""`retrieval`: the nearest training example by object shape and instruction, its grasp carried over.
+
+Index (built from the TRAIN split of a dataset, or loaded from a checkpoint folder): every train
+sample (agents.samples: a conversation's final grasp request with its ground-truth grasp), with
+- the instruction's MiniLM embedding (agents.common.TextEmbedder, unit vectors), and
+- its object's shape descriptor (agents.common.shape_descriptor: box extents and centre + D2
+  shape distribution) and object frame (box centre, scale).
+Query (same hand only): distance = shape_weight * |d_q - d_i| / shape_norm + text_weight * (1 - cos),
+with shape_norm the median descriptor distance between train objects (so both terms are O(1)).
+
+Transfer: objects of the library share canonical frames per category, so the grasp keeps its
+orientation and joints; its hand centre (agents.common.hand_centre) is moved from the train
+object's frame to the query's: c_q + (s_q / s_t) (h_t - c_t). Optionally (backoff, default on)
+the hand is then backed off along its approach axis in 5 mm steps, up to BACKOFF_MAX, until no
+observed object point lies deeper than BACKOFF_TOL inside the hand (a point-cloud check: the agent
+sees only obs, not the mesh).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mg_env.grasp import Grasp
+from mg_env.hands import get_hand
+from mg_env.metrics import points_in_hand_depth_cm
+
+from .base import Agent, hand_of, register_agent
+from .common import hand_centre, object_frame, shape_descriptor, text_embedder
+
+BACKOFF_STEP = 0.005  # m: finer than the fingers' ~2 cm thickness, coarse enough for a few checks
+BACKOFF_MAX = 0.03  # m: beyond 3 cm the fingers no longer reach the surface the example touched
+BACKOFF_TOL = 0.2  # cm: the env forgives small initial penetration; 2 mm leaves margin below its limit
+
+
+@register_agent("retrieval")
+class RetrievalAgent(Agent):
+    """Options: dataset (folder; its train split is the index), split ("train"), shape_weight (1.0),
+    text_weight (1.0): equal say to object and instruction, both terms normalised to O(1);
+    backoff (true): back off penetrating transfers along the approach axis."""
+
+    def __init__(self, dataset: str | None = None, split: str = "train", shape_weight: float = 1.0,
+                 text_weight: float = 1.0, backoff: bool = True, seed: int = 0, _index: dict | None = None):
+        if shape_weight < 0 or text_weight < 0 or shape_weight + text_weight == 0:
+            raise ValueError("retrieval: shape_weight and text_weight must be >= 0 and not both 0")
+        self.config = {"dataset": None if dataset is None else str(dataset), "split": split,
+                       "shape_weight": float(shape_weight), "text_weight": float(text_weight), "backoff": bool(backoff)}
+        if _index is None:
+            if dataset is None:
+                raise ValueError("retrieval agent needs dataset=DIR (its train split is the index) or a checkpoint")
+            _index = build_index(dataset, split)
+        self.index = _index
+        self.hands = tuple(sorted(set(self.index["hand"].tolist())))
+        self._embed = None
+        self.seed(seed)
+
+    # --- the neighbour ---------------------------------------------------------------------------
+    def nearest(self, obs: dict) -> int:
+        hand = self.check_hand(hand_of(obs))
+        ix = self.index
+        mine = np.flatnonzero(ix["hand"] == hand)
+        d_shape = np.linalg.norm(ix["descriptor"][mine] - shape_descriptor(obs["points"]), axis=1) / float(ix["shape_norm"])
+        if self.config["text_weight"] > 0:
+            self._embed = self._embed or text_embedder()
+            q = self._embed.embed([str(obs.get("instruction", ""))])[0]
+            d_text = 1.0 - ix["text"][mine] @ q
+        else:
+            d_text = np.zeros(len(mine))
+        d = self.config["shape_weight"] * d_shape + self.config["text_weight"] * d_text
+        return int(mine[np.argmin(d)])  # argmin: the first of equals, in index (sample id) order
+
+    def act(self, obs: dict) -> Grasp:
+        i = self.nearest(obs)
+        ix = self.index
+        spec = get_hand(str(ix["hand"][i]))
+        v = ix["grasp"][i, :spec.grasp_dim].astype(np.float64)
+        R = Rotation.from_rotvec(v[3:6]).as_matrix()
+        h_local = np.asarray(hand_centre(spec.name))
+        c_t, s_t = ix["centre"][i], float(ix["scale"][i])
+        c_q, s_q = object_frame(obs["points"])
+        h_q = c_q + (s_q / s_t) * (v[:3] + R @ h_local - c_t)
+        grasp = Grasp(spec.name, h_q - R @ h_local, v[3:6], v[6:])
+        return self._backoff(grasp, np.asarray(obs["points"])) if self.config["backoff"] else grasp
+
+    def _backoff(self, grasp: Grasp, points: np.ndarray) -> Grasp:
+        spec = grasp.spec
+        a = grasp.to_matrix()[:3, :3] @ np.asarray(spec.approach)
+        for k in range(int(round(BACKOFF_MAX / BACKOFF_STEP)) + 1):
+            g = Grasp(spec.name, grasp.position - a * BACKOFF_STEP * k, grasp.rotation, grasp.joints)
+            if points_in_hand_depth_cm(spec, spec.link_poses(g.to_matrix(), g.joints), points) <= BACKOFF_TOL:
+                return g
+        return grasp  # nothing clears: keep the transfer as it was (the env will judge it)
+
+    # --- saving ----------------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path / "index.npz", **self.index)
+        (path / "config.json").write_text(json.dumps(self.config, indent=1, sort_keys=True) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, **kwargs) -> "RetrievalAgent":
+        path = Path(path)
+        if not (path / "index.npz").exists():
+            raise FileNotFoundError(f"retrieval checkpoint {str(path)!r} has no index.npz")
+        cfg = {**json.loads((path / "config.json").read_text()), **kwargs}
+        with np.load(path / "index.npz", allow_pickle=False) as z:
+            index = {k: z[k] for k in z.files}
+        return cls(**cfg, _index=index)
+
+
+def build_index(dataset: str | Path, split: str = "train") -> dict:
+    """Arrays of the retrieval index (see the module docstring), one row per train sample."""
+    from mg_env.objects import load_asset
+
+    from .samples import load_samples
+
+    samples = load_samples(dataset, split)
+    if not samples:
+        raise ValueError(f"dataset {dataset}: no {split!r} samples to retrieve from")
+    objects = sorted({s.object_id for s in samples})
+    desc, frames = {}, {}
+    for o in objects:
+        pts = load_asset(o).point_cloud().points  # the cloud the env observes for this object
+        desc[o], frames[o] = shape_descriptor(pts), object_frame(pts)
+    D = np.stack([desc[o] for o in objects])
+    pair = np.linalg.norm(D[:, None] - D[None], axis=-1)[np.triu_indices(len(objects), 1)]
+    shape_norm = float(np.median(pair)) if len(pair) else 1.0
+    dim = max(get_hand(s.hand).grasp_dim for s in samples)
+    grasp = np.full((len(samples), dim), np.nan, dtype=np.float64)
+    for k, s in enumerate(samples):
+        grasp[k, :len(s.gt)] = s.gt
+    return {
+        "id": np.array([s.id for s in samples]), "hand": np.array([s.hand for s in samples]),
+        "object": np.array([s.object_id for s in samples]), "grasp": grasp,
+        "text": text_embedder().embed([s.instruction for s in samples]),
+        "descriptor": np.stack([desc[s.object_id] for s in samples]),
+        "centre": np.stack([frames[s.object_id][0] for s in samples]),
+        "scale": np.array([frames[s.object_id][1] for s in samples]),
+        "shape_norm": np.array(shape_norm if shape_norm > 0 else 1.0),
+    }
