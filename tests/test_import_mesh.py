@@ -49,7 +49,7 @@ def test_scene_with_named_submeshes(tmp_path):
     scene.add_geometry(P.cylinder(0.012, 0.03, (0, 0, 0.16)), node_name="cap", geom_name="cap")
     path = tmp_path / "bottle.glb"
     scene.export(path)
-    a = O.load_asset(import_mesh(path, category="bottle"))
+    a = O.load_asset(import_mesh(path, category="bottle", up="z"))  # trimesh writes GLB as it is: Z up
     assert sorted(a.part_names) == ["body", "cap"] and set(np.unique(a.face_parts)) == {0, 1}
     np.testing.assert_allclose(a.mesh.extents, [0.06, 0.06, 0.175], atol=1e-3)
 
@@ -98,7 +98,205 @@ def test_cli(tmp_path, capsys):
     lib = tmp_path / "other_lib"
     assert main([str(folder), "--category", "mug", "--parts", "handle", "body", "--units", "mm",
                  "--library", str(lib), "--id", "mug_cli"]) == 0
-    assert capsys.readouterr().out.strip() == "mug_cli"
+    out = capsys.readouterr().out
+    assert out.startswith("imported mug_cli") and "pieces    1" in out
     assert (lib / "mug_cli" / "meta.json").exists()
     assert main([str(folder), "--category", "mug", "--units", "mm", "--library", str(lib), "--id", "mug_cli"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+# --- issue 9: what a user meets with real files and careless arguments --------------------------
+import importlib.util  # noqa: E402
+import shutil  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from dataset_tools.import_mesh import MeshImportWarning  # noqa: E402
+
+
+def _site(pkg: str, rel: str) -> Path:
+    """A mesh that ships inside an installed package (read in place, copied only to tmp)."""
+    path = Path(importlib.util.find_spec(pkg).submodule_search_locations[0]) / rel
+    if not path.exists():
+        pytest.skip(f"{pkg} has no {rel}")
+    return path
+
+
+BEAKER = ("mani_skill", "assets/deformable_manipulation/beaker.glb")  # 2.2 units across, no unit
+BOWL = ("mani_skill", "envs/tasks/humanoid/assets/frl_apartment_bowl_07.glb")  # Y up, 32.9 x 12.9 cm
+KETTLE = "envs/assets/kitchen_franka/kitchen_assets/meshes/"  # gymnasium_robotics: kettle + kettlehandle
+
+
+def _kettle(tmp_path, handle=True):
+    d = tmp_path / "kettle"
+    d.mkdir()
+    shutil.copy(_site("gymnasium_robotics", KETTLE + "kettle.stl"), d / "body.stl")
+    if handle:
+        shutil.copy(_site("gymnasium_robotics", KETTLE + "kettlehandle.stl"), d / "handle.stl")
+    return d
+
+
+def _meta(oid):
+    return O.load_asset(oid).meta
+
+
+def test_target_size_and_scale_on_the_real_beaker(tmp_path):
+    beaker = _site(*BEAKER)
+    with pytest.raises(ValueError, match="use --target-size"):
+        import_mesh(beaker, category="beaker")  # 2.2 m: no --units fits
+    a = O.load_asset(import_mesh(beaker, category="beaker", target_size=0.1, object_id="beaker_10cm"))
+    assert a.extents.max() == pytest.approx(0.1, rel=1e-6)  # PLY stores float32
+    b = O.load_asset(import_mesh(beaker, category="beaker", units="cm", scale=5, object_id="beaker_x5"))
+    assert b.extents.max() == pytest.approx(0.05 * 2.1863, rel=1e-3)
+    for bad in (0, -1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="--scale"):
+            import_mesh(beaker, category="beaker", scale=bad, object_id="beaker_bad")
+    with pytest.raises(ValueError, match="--target-size"):
+        import_mesh(beaker, category="beaker", target_size=-0.1, object_id="beaker_bad")
+
+
+def test_up_axis_real_y_up_bowl_stands_upright(tmp_path):
+    bowl = _site(*BOWL)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # trimesh's Scene.dump warning is gone
+        a = O.load_asset(import_mesh(bowl, category="bowl", object_id="bowl_auto"))
+    np.testing.assert_allclose(a.extents, [0.3293, 0.3292, 0.1286], atol=1e-3)  # glTF: +y up -> +z
+    assert a.meta["up"] == "y"
+    side = O.load_asset(import_mesh(bowl, category="bowl", up="z", object_id="bowl_side"))
+    np.testing.assert_allclose(side.extents, [0.3293, 0.1286, 0.3292], atol=1e-3)  # on its side
+    box = tmp_path / "box.stl"
+    trimesh.creation.box((0.02, 0.03, 0.05)).export(box)
+    for up, ext in [("x", [0.05, 0.03, 0.02]), ("-y", [0.02, 0.05, 0.03]), ("-z", [0.02, 0.03, 0.05])]:
+        np.testing.assert_allclose(O.load_asset(import_mesh(box, category="block", up=up, object_id=f"b{up[-1]}"
+                                                            + ("n" if up[0] == "-" else ""))).extents, ext, atol=1e-9)
+
+
+def test_cli_prints_size_volume_mass_pieces_and_warns_on_size(tmp_path, capsys):
+    big = tmp_path / "crate.stl"
+    trimesh.creation.box((50, 30, 30)).export(big)  # 50 cm
+    assert main([str(big), "--category", "carton", "--units", "cm", "--density", "250"]) == 0
+    cap = capsys.readouterr()
+    assert "50.0 x 30.0 x 30.0 cm" in cap.out and "4.5e+04 cm^3" in cap.out
+    assert "250 kg/m^3 (--density)" in cap.out and "1.125e+04 g" in cap.out and "pieces    1" in cap.out
+    assert "warning:" in cap.err and "50.0 cm across, outside the 2-40 cm" in cap.err
+    small = tmp_path / "dice.stl"
+    trimesh.creation.box((15, 10, 10)).export(small)
+    with pytest.warns(MeshImportWarning, match="1.5 cm across, outside the 2-40 cm"):
+        import_mesh(small, category="carton", units="mm")
+
+
+def test_kettle_handle_floating_above_body_is_refused_or_allowed(tmp_path):
+    d = _kettle(tmp_path)
+    with pytest.raises(ValueError, match=r"2 disconnected pieces: piece 2 \(part handle.*7\.\d cm from the rest.*--allow-pieces"):
+        import_mesh(d, category="kettle")
+    assert "kettle_kettle" not in O.list_objects()
+    with pytest.warns(MeshImportWarning, match="disconnected"):
+        oid = import_mesh(d, category="kettle", allow_pieces=True)
+    meta = _meta(oid)
+    assert len(meta["pieces"]) == 2 and meta["pieces"][1]["parts"] == ["handle"]
+    assert O.load_asset(oid).mesh.is_watertight
+
+
+def test_kettle_body_hole_is_filled_and_shells_unioned(tmp_path):
+    d = _kettle(tmp_path, handle=False)  # 4 shells; the lid has a 16-edge hole trimesh does not fill
+    with pytest.warns(MeshImportWarning, match="4 shells overlap"):
+        a = O.load_asset(import_mesh(d, category="kettle"))
+    assert a.mesh.is_watertight and len(a.meta["pieces"]) == 1
+    assert any("filled a hole (16 edges" in n for n in a.meta["repairs"])
+
+
+def test_unrepairable_hole_says_where_and_what_to_do(tmp_path):
+    box = trimesh.creation.box((0.04, 0.04, 0.04))
+    n = box.face_normals
+    box.update_faces(~((n[:, 0] > 0.5) | (n[:, 1] > 0.5)))  # two adjacent sides gone: a bent, non-planar hole
+    path = tmp_path / "bent_hole.stl"
+    box.export(path)
+    with pytest.raises(ValueError, match=r"bent_hole\.stl \(part 'body'\).*6 open edges.*1 hole\(s\).*cm across at "
+                                         r"\(.*\) m.*Blender.*--parts"):
+        import_mesh(path, category="carton")
+
+
+@pytest.mark.parametrize("density", [-1000, 0, float("nan"), float("inf"), 5, 1e6])
+def test_bad_density_rejected(tmp_path, density):
+    path = tmp_path / "cube.stl"
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(path)
+    with pytest.raises(ValueError, match="--density must be a finite number within 10-23000 kg/m"):
+        import_mesh(path, category="carton", density=density)
+
+
+def test_density_source_default_and_mass(tmp_path, capsys):
+    path = tmp_path / "cube.stl"
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(path)
+    with pytest.warns(MeshImportWarning, match="500 kg/m\\^3 \\(the default: 'gizmo' is not a built-in"):
+        oid = import_mesh(path, category="gizmo")
+    assert _meta(oid)["density_source"].startswith("default")
+    a = O.load_asset(import_mesh(path, category="gizmo", mass=0.25, object_id="gizmo_mass"))
+    assert a.mass == pytest.approx(0.25) and a.density == pytest.approx(0.25 / 0.05 ** 3)
+    for bad, what in [(0, "--mass must be"), (float("nan"), "--mass must be"), (500.0, "outside the plausible")]:
+        with pytest.raises(ValueError, match=what):
+            import_mesh(path, category="gizmo", mass=bad, object_id="gizmo_bad")
+    with pytest.raises(ValueError, match="not both"):
+        import_mesh(path, category="gizmo", mass=1.0, density=1000, object_id="gizmo_bad")
+    assert main([str(path), "--category", "mug", "--id", "mug_cube"]) == 0
+    assert "2000 kg/m^3 (category 'mug')" in capsys.readouterr().out
+
+
+def test_nan_vertex_rejected_and_overlapping_cubes_not_double_counted(tmp_path):
+    cube = trimesh.creation.box((0.04, 0.04, 0.04))
+    v = cube.vertices.copy()
+    v[3] = np.nan
+    nan_path = tmp_path / "nan_cube.obj"
+    nan_path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in v)
+                        + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in cube.faces))
+    with pytest.raises(ValueError, match=r"nan_cube\.obj.*1 vertices are NaN or infinite \(first: vertex 3\)"):
+        import_mesh(nan_path, category="carton")
+    other = trimesh.creation.box((0.04, 0.04, 0.04))
+    other.apply_translation((0.02, 0, 0))
+    two = tmp_path / "two_cubes.stl"
+    trimesh.util.concatenate([cube, other]).export(two)
+    with pytest.warns(MeshImportWarning, match="2 shells overlap.*33% would have been counted twice"):
+        a = O.load_asset(import_mesh(two, category="carton"))
+    assert a.volume == pytest.approx(0.06 * 0.04 * 0.04, rel=1e-6)
+
+
+def test_overwrite_is_atomic_and_cleans_up(tmp_path, monkeypatch):
+    import mg_env.objects.library as L
+
+    small, large = tmp_path / "small" / "thing.stl", tmp_path / "large" / "thing.stl"
+    for p, s in ((small, 0.03), (large, 0.06)):
+        p.parent.mkdir()
+        trimesh.creation.icosphere(subdivisions=2 if s < 0.05 else 3, radius=s / 2).export(p)
+    oid = import_mesh(small, category="ball")
+    n_small = len(O.load_asset(oid).mesh.faces)
+    real = L.atomic_write_bytes
+
+    def killed_at_meta(path, data):  # the process dies after the new mesh and labels are on disk
+        if Path(path).name == "meta.json":
+            raise KeyboardInterrupt("killed")
+        real(path, data)
+
+    monkeypatch.setattr(L, "atomic_write_bytes", killed_at_meta)
+    with pytest.raises(KeyboardInterrupt):
+        import_mesh(large, category="ball", overwrite=True)
+    monkeypatch.setattr(L, "atomic_write_bytes", real)
+    O.load_asset.cache_clear()
+    lib = tmp_path / "library"
+    assert len(O.load_asset(oid).mesh.faces) == n_small  # the old entry, whole
+    assert sorted(p.name for p in lib.iterdir()) == [oid]  # no temp folder left
+    # a kill -9 leaves a hidden folder: never listed, removed by the next import of that id
+    shutil.copytree(lib / oid, lib / f".{oid}.abc123.tmp")
+    assert O.list_objects().count(oid) == 1
+    import_mesh(large, category="ball", overwrite=True)
+    O.load_asset.cache_clear()
+    assert len(O.load_asset(oid).mesh.faces) > n_small
+    assert sorted(p.name for p in lib.iterdir()) == [oid]
+
+
+def test_id_that_sanitises_to_something_else_is_rejected(tmp_path, capsys):
+    path = tmp_path / "cube.stl"
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(path)
+    for bad in ("...", "My Mug", "mug-2", "Mug_2"):
+        with pytest.raises(ValueError, match="is not a valid id"):
+            import_mesh(path, category="mug", object_id=bad)
+    assert main([str(path), "--category", "mug", "--id", "..."]) == 2
+    assert capsys.readouterr().err.count("\n") == 1

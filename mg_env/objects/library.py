@@ -6,13 +6,19 @@ Layout of `library_root()` (`$MG_ENV_LIBRARY`, default `cache_dir("library")`):
     <object_id>/face_parts.npy   (F,) int32 part index per face, same face order as mesh.ply
     <object_id>/meta.json        object_id, category, part_names, density, source, ...
 
-`meta.json` is written last, so a folder without it (an interrupted import) is ignored.
+An entry is written complete into a hidden folder beside it (`.<object_id>.<random>.tmp`) and then
+swapped in with one rename (Linux `renameat2(RENAME_EXCHANGE)`; elsewhere two renames, between which
+the entry is briefly absent, never half-written). Hidden folders are never listed, and leftovers of
+a killed import are removed by the next import of that id. A folder without meta.json is ignored.
 """
 from __future__ import annotations
 
+import ctypes
 import io
 import json
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +46,7 @@ def library_metas(root: Path | None = None) -> dict[str, dict]:
         return out
     for e in entries:
         mp = os.path.join(e.path, "meta.json")
-        if e.is_dir() and os.path.exists(mp):
+        if not e.name.startswith(".") and e.is_dir() and os.path.exists(mp):
             try:
                 with open(mp) as f:
                     meta = json.load(f)
@@ -50,16 +56,50 @@ def library_metas(root: Path | None = None) -> dict[str, dict]:
     return out
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two existing paths in one atomic rename (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    return fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
 def write_library_object(root: Path, object_id: str, mesh: trimesh.Trimesh, face_parts: np.ndarray,
                          meta: dict) -> Path:
-    d = Path(root) / object_id
-    d.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(d / "mesh.ply", trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
-    buf = io.BytesIO()
-    np.save(buf, np.asarray(face_parts, dtype=np.int32))
-    atomic_write_bytes(d / "face_parts.npy", buf.getvalue())
-    atomic_write_bytes(d / "meta.json", json.dumps(meta, indent=2, sort_keys=True).encode())
-    return d
+    """Write the entry beside the old one and swap it in; replaces an existing entry (the caller decides
+    whether that is allowed). Returns the entry folder."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob(f".{object_id}.*.tmp"):  # left by an import that was killed
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{object_id}.", suffix=".tmp"))
+    final = root / object_id
+    try:
+        atomic_write_bytes(tmp / "mesh.ply", trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(face_parts, dtype=np.int32))
+        atomic_write_bytes(tmp / "face_parts.npy", buf.getvalue())
+        atomic_write_bytes(tmp / "meta.json", json.dumps(meta, indent=2, sort_keys=True).encode())
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700 folders; a library is meant to be shared
+        if not final.exists():
+            os.rename(tmp, final)
+        elif not _exchange(tmp, final):
+            old = root / f".{object_id}.old.tmp"
+            os.rename(final, old)
+            os.rename(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # after a swap: the old entry; after a failure: the new one
+    return final
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
 
 
 def read_library_object(meta: dict) -> tuple[trimesh.Trimesh, np.ndarray]:
