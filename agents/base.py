@@ -32,6 +32,7 @@ BUILTIN_MODULES: dict[str, str] = {
     "cvae": ".cvae",
     "oracle": ".oracle",
     "far": ".oracle",
+    "graspllm": ".graspllm.agent",
 }
 
 

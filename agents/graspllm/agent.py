@@ -1,0 +1,71 @@
+"""Multi-GraspLLM as an `Agent`: `make_agent("graspllm", checkpoint=DIR, decode="ar"|"parallel")`.
+
+Without a checkpoint it loads the committed CPU-recipe model (`DEFAULT_CHECKPOINT`). The question is
+the env's instruction, or "How do you grasp the {object} using the {hand}?" when it is empty (the
+object's category name comes from its id, as a user would name it). `temperature` > 0 samples bins
+(seeded per sample through `Agent.seed`), 0 is greedy.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mg_env.grasp import Grasp
+from mg_env.hands import get_hand
+
+from ..base import Agent, hand_of, register_agent
+from .model import GraspLLM
+
+DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "cpu_mix"
+
+
+def object_name(object_id: str) -> str:
+    """'spray_bottle_003' -> 'spray bottle', 'cube_6cm' -> 'cube'."""
+    stem, _, tail = str(object_id).rpartition("_")
+    name = stem if tail.isdigit() else str(object_id).split("_")[0]
+    return (name or str(object_id)).replace("_", " ")
+
+
+@register_agent("graspllm")
+class GraspLLMAgent(Agent):
+    def __init__(self, checkpoint: str | Path | None = None, decode: str = "ar", temperature: float = 0.0,
+                 threads: int | None = None, model: GraspLLM | None = None):
+        if decode not in ("ar", "parallel"):
+            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
+        if threads:
+            torch.set_num_threads(int(threads))
+        self.model = model if model is not None else GraspLLM.load(checkpoint or DEFAULT_CHECKPOINT)
+        self.decode, self.temperature = decode, float(temperature)
+        self.hands = tuple(self.model.binner.hands)
+        self.gen = torch.Generator().manual_seed(0)
+        self._cpu, self._n = 0.0, 0
+
+    def seed(self, seed: int) -> None:
+        super().seed(seed)
+        self.gen = torch.Generator().manual_seed(int(seed) % (2**63))
+
+    def question(self, obs: dict, hand: str) -> str:
+        text = str(obs.get("instruction") or "").strip()
+        return text or f"How do you grasp the {object_name(obs.get('object', 'object'))} using the {get_hand(hand).title}?"
+
+    def act(self, obs: dict) -> Grasp:
+        hand = self.check_hand(hand_of(obs))
+        c0 = time.process_time()
+        v = self.model.grasp_vector(obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode,
+                                    temperature=self.temperature, generator=self.gen)
+        self._cpu += time.process_time() - c0
+        self._n += 1
+        return Grasp.from_vector(hand, np.asarray(v))
+
+    def stats(self) -> dict:
+        return {"decode": self.decode, "grasps": self._n, "cpu_s_per_grasp": self._cpu / max(self._n, 1)}
+
+    def save(self, path: str | Path) -> Path:
+        return self.model.save(path)
+
+    @classmethod
+    def load(cls, path: str | Path, **kwargs) -> "GraspLLMAgent":
+        return cls(checkpoint=path, **kwargs)

@@ -1,0 +1,217 @@
+"""Multi-GraspLLM: frozen point encoder -> MLP adaptor -> LLM (+ LoRA) emitting per-hand grasp-bin tokens.
+
+The special tokens live in their own embedding table (`new_emb`, tied as output rows, as SmolLM2 ties
+its embeddings), so the base vocabulary and tokenizer stay untouched and only the new rows train.
+Two decoders, both always valid (exactly the hand's number of bins, only bin tokens):
+- `decode="ar"` (paper): greedy next-token decoding with a KV cache, logits restricted to bin tokens;
+- `decode="parallel"` (beyond the paper): ONE forward pass of the prompt; a head on the hidden state at
+  the hand token predicts every dimension's bin at once (trained jointly, `parallel_weight`).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from mg_env.cache import atomic_write_json
+from mg_env.hands import get_hand
+
+from .config import GraspLLMConfig
+from .data import IGNORE, POINT_SLOT, Formatter
+from .encoder import EncoderConfig, PointEncoder
+from .llm import add_lora, load_llm
+from .pretrain import load_encoder, save_encoder
+from .tokens import GraspBinner, Vocab
+
+TINY_ENCODER = EncoderConfig(n_points=256, n_groups=16, group_size=16, width=32, depth=1, heads=2)
+
+
+class GraspLLM(nn.Module):
+    def __init__(self, cfg: GraspLLMConfig, bounds: dict, encoder: PointEncoder | None = None, llm=None):
+        super().__init__()
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        if encoder is None:
+            encoder = load_encoder(cfg.encoder) if cfg.encoder else PointEncoder(TINY_ENCODER).eval().requires_grad_(False)
+        self.encoder = encoder
+        self.llm, self.tok = llm if llm is not None else load_llm(cfg.llm, cfg.n_layers, cfg.seed)
+        self.binner = GraspBinner(bounds, cfg.n_bins)
+        base_vocab = self.llm.get_input_embeddings().weight.shape[0]
+        self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins)
+        self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token)
+        H = self.llm.config.hidden_size
+        hid = cfg.adaptor_hidden or H
+        self.adaptor = nn.Sequential(nn.Linear(encoder.cfg.width, hid), nn.GELU(), nn.Linear(hid, H))
+        self.scale_mlp = nn.Sequential(nn.Linear(1, 64), nn.GELU(), nn.Linear(64, H))
+        std = float(self.llm.get_input_embeddings().weight.std())
+        self.new_emb = nn.Embedding(len(self.vocab), H)
+        nn.init.normal_(self.new_emb.weight, std=std)
+        # one-pass decoder: per (hand, dimension) query vectors read from the hidden state, scored against bin codes
+        self.dim_offset, n = {}, 0
+        for h in self.binner.hands:
+            self.dim_offset[h], n = n, n + self.binner.dim(h)
+        self.par_query = nn.Linear(H, n * cfg.parallel_dim)
+        self.par_codes = nn.Parameter(torch.randn(cfg.n_bins, cfg.parallel_dim) / cfg.parallel_dim ** 0.5)
+        self.has_lora = False
+
+    # --- parts -------------------------------------------------------------------------------------
+    def enable_lora(self) -> None:
+        if self.cfg.lora_rank and not self.has_lora:
+            add_lora(self.llm, self.cfg.lora_rank, self.cfg.lora_alpha, self.cfg.seed)
+            self.has_lora = True
+
+    def head_params(self) -> list[nn.Parameter]:
+        """Stage 1's trainable set: adaptor, scale MLP, special-token rows, one-pass decoder head."""
+        return [*self.adaptor.parameters(), *self.scale_mlp.parameters(), *self.new_emb.parameters(),
+                *self.par_query.parameters(), self.par_codes]
+
+    def lora_params(self) -> list[nn.Parameter]:
+        return [p for n, p in self.llm.named_parameters() if "lora_" in n]
+
+    def embed(self, ids: torch.Tensor, points: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+        """ids (B, T) with POINT_SLOT placeholders -> input embeddings (B, T, H)."""
+        V0 = self.vocab.base_vocab
+        base = self.llm.get_input_embeddings()(ids.clamp(0, V0 - 1))
+        new = self.new_emb((ids - V0).clamp(0, len(self.vocab) - 1))
+        x = torch.where((ids >= V0)[..., None], new, base)
+        is_scale = (ids == self.vocab.scale)[..., None]
+        x = x + is_scale * self.scale_mlp(torch.log(scales.clamp_min(1e-4))[:, None] / 3.0)[:, None]
+        slot = ids == POINT_SLOT
+        if slot.any():
+            p = self.adaptor(points)  # (B, G, H); every row has exactly G slots, in order
+            x = x.masked_scatter(slot[..., None], p[slot.any(1)].to(x.dtype))
+        return x
+
+    def hidden(self, x: torch.Tensor, mask: torch.Tensor | None = None, cache=None):
+        out = self.llm.model(inputs_embeds=x, attention_mask=mask, cache=cache, use_cache=cache is not None)
+        return out.last_hidden_state, out.cache
+
+    def out_weight(self) -> torch.Tensor:
+        return torch.cat([self.llm.get_output_embeddings().weight, self.new_emb.weight])
+
+    def bin_logits(self, h: torch.Tensor) -> torch.Tensor:
+        return h @ self.new_emb.weight[self.vocab.bin0 - self.vocab.base_vocab:].T
+
+    def parallel_logits(self, h: torch.Tensor, hand: str) -> torch.Tensor:
+        """h (B, H) -> (B, D, n_bins) for `hand`."""
+        D, d = self.binner.dim(hand), self.cfg.parallel_dim
+        q = self.par_query(h).reshape(h.shape[0], -1, d)
+        o = self.dim_offset[hand]
+        return q[:, o:o + D] @ self.par_codes.T
+
+    # --- training ----------------------------------------------------------------------------------
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        x = self.embed(batch["ids"], batch["points"], batch["scales"])
+        h, _ = self.hidden(x, batch["mask"])
+        lab = batch["labels"]
+        sel = lab != IGNORE
+        logits = h[sel] @ self.out_weight().T  # only labelled positions pay the vocabulary projection
+        ce = F.cross_entropy(logits, lab[sel])
+        stats = {"ce": ce.item(), "tokens": int(batch["mask"].sum())}
+        is_bin = lab[sel] >= self.vocab.bin0
+        if is_bin.any():
+            stats["bin_acc"] = float((logits[is_bin].argmax(-1) == lab[sel][is_bin]).float().mean())
+        par = torch.zeros(())
+        if batch["queries"] and self.cfg.parallel_weight > 0:
+            terms = []
+            for i, p, hand, bins in batch["queries"]:
+                lg = self.parallel_logits(h[i, p][None], hand)[0]
+                terms.append(F.cross_entropy(lg, bins, reduction="sum"))
+                stats["par_hits"] = stats.get("par_hits", 0) + int((lg.argmax(-1) == bins).sum())
+                stats["par_n"] = stats.get("par_n", 0) + len(bins)
+            par = torch.stack(terms).sum() / stats["par_n"]
+            stats["par_ce"] = par.item()
+        return ce + self.cfg.parallel_weight * par, stats
+
+    # --- inference ---------------------------------------------------------------------------------
+    @torch.no_grad()
+    def point_tokens(self, points, scale=None) -> tuple[torch.Tensor, torch.Tensor]:
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float32).reshape(1, -1, 3)
+        s = torch.as_tensor([float(np.asarray(scale).reshape(-1)[0])] if scale is not None else
+                            [float(pts[0].norm(dim=-1).max())], dtype=torch.float32)
+        return self.encoder(self.encoder.prepare(pts, s)), s
+
+    @torch.no_grad()
+    def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
+                    decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None) -> np.ndarray:
+        """Bins (D,) of one grasp for `hand`: always D integers in [0, n_bins)."""
+        from transformers import DynamicCache
+
+        hand = get_hand(hand).name
+        D = self.binner.dim(hand)
+        ids = torch.tensor([self.fmt.grasp_prompt(question, hand)])
+        x = self.embed(ids, tokens, scale)
+        if decode == "parallel":
+            h, _ = self.hidden(x)
+            lg = self.parallel_logits(h[:, -1], hand)[0]
+            return self._pick(lg, temperature, generator).numpy()
+        if decode != "ar":
+            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
+        cache = DynamicCache()
+        h, cache = self.hidden(x, cache=cache)
+        out = []
+        for _ in range(D):
+            b = self._pick(self.bin_logits(h[:, -1]), temperature, generator)  # (1,)
+            out.append(int(b[0]))
+            nxt = self.new_emb(b + (self.vocab.bin0 - self.vocab.base_vocab))[:, None]
+            h, cache = self.hidden(nxt, cache=cache)
+        return np.array(out, dtype=np.int64)
+
+    @staticmethod
+    def _pick(logits: torch.Tensor, temperature: float, generator) -> torch.Tensor:
+        if temperature <= 0:
+            return logits.argmax(-1)
+        return torch.multinomial(F.softmax(logits / temperature, -1), 1, generator=generator)[..., 0]
+
+    def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
+        tokens, s = self.point_tokens(points, scale)
+        return self.binner.decode(get_hand(hand).name, self.decode_bins(tokens, s, question, hand, decode, **kw))
+
+    # --- saving ------------------------------------------------------------------------------------
+    def trainable_state(self) -> dict[str, torch.Tensor]:
+        keep = ("adaptor.", "scale_mlp.", "new_emb.", "par_query.", "par_codes")
+        sd = {k: v for k, v in self.state_dict().items() if k.startswith(keep) or "lora_" in k}
+        if self.cfg.llm == "tiny":  # a tiny LM is built from a config: its (random) base weights travel too
+            sd.update({k: v for k, v in self.state_dict().items() if k.startswith("llm.") and "lora_" not in k})
+        return {k: v.detach().contiguous().clone() for k, v in sd.items()}
+
+    def save(self, path: str | Path, extra: dict | None = None) -> Path:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        sd = self.trainable_state()
+        if self.cfg.llm == "tiny":  # tied weights share memory: store the embedding once
+            sd.pop("llm.lm_head.weight", None)
+        save_file(sd, str(path / "model.safetensors"))
+        save_encoder(self.encoder, path / "encoder")
+        atomic_write_json(path / "config.json", {"config": self.cfg.to_dict(), "binner": self.binner.to_dict(),
+                                                 "has_lora": self.has_lora, **(extra or {})})
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, llm=None) -> "GraspLLM":
+        path = Path(path)
+        if not (path / "config.json").exists() or not (path / "model.safetensors").exists():
+            raise FileNotFoundError(f"no Multi-GraspLLM checkpoint at {str(path)!r} (needs config.json and "
+                                    f"model.safetensors; train one with python -m agents.graspllm.train)")
+        meta = json.loads((path / "config.json").read_text())
+        cfg = GraspLLMConfig(**meta["config"])
+        binner = meta["binner"]
+        if binner["n_bins"] != cfg.n_bins:
+            raise ValueError(f"checkpoint {path}: binner has {binner['n_bins']} bins, config {cfg.n_bins}")
+        model = cls(cfg, binner["bounds"], encoder=load_encoder(path / "encoder"), llm=llm)
+        if meta.get("has_lora"):
+            model.enable_lora()
+        sd = load_file(str(path / "model.safetensors"))
+        missing, unexpected = model.load_state_dict(sd, strict=False)
+        if unexpected:
+            raise ValueError(f"checkpoint {path}: unexpected weights {unexpected[:5]}")
+        need = set(model.trainable_state()) - {"llm.lm_head.weight"}
+        lost = sorted(need & set(missing))
+        if lost:
+            raise ValueError(f"checkpoint {path}: missing weights {lost[:5]}")
+        return model.eval()
