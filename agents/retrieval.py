@@ -39,18 +39,21 @@ BACKOFF_TOL = 0.2  # cm: the env forgives small initial penetration; 2 mm leaves
 class RetrievalAgent(Agent):
     """Options: dataset (folder; its train split is the index), split ("train"), shape_weight (1.0),
     text_weight (1.0): equal say to object and instruction, both terms normalised to O(1);
-    backoff (true): back off penetrating transfers along the approach axis."""
+    backoff (true): back off penetrating transfers along the approach axis; hands / objects
+    (default all): restrict the index (e.g. leave an object out in tests)."""
 
     def __init__(self, dataset: str | None = None, split: str = "train", shape_weight: float = 1.0,
-                 text_weight: float = 1.0, backoff: bool = True, seed: int = 0, _index: dict | None = None):
+                 text_weight: float = 1.0, backoff: bool = True, hands: list[str] | None = None,
+                 objects: list[str] | None = None, seed: int = 0, _index: dict | None = None):
         if shape_weight < 0 or text_weight < 0 or shape_weight + text_weight == 0:
             raise ValueError("retrieval: shape_weight and text_weight must be >= 0 and not both 0")
         self.config = {"dataset": None if dataset is None else str(dataset), "split": split,
-                       "shape_weight": float(shape_weight), "text_weight": float(text_weight), "backoff": bool(backoff)}
+                       "shape_weight": float(shape_weight), "text_weight": float(text_weight), "backoff": bool(backoff),
+                       "hands": hands, "objects": objects}
         if _index is None:
             if dataset is None:
                 raise ValueError("retrieval agent needs dataset=DIR (its train split is the index) or a checkpoint")
-            _index = build_index(dataset, split)
+            _index = build_index(dataset, split, hands, objects)
         self.index = _index
         self.hands = tuple(sorted(set(self.index["hand"].tolist())))
         self._embed = None
@@ -112,13 +115,15 @@ class RetrievalAgent(Agent):
         return cls(**cfg, _index=index)
 
 
-def build_index(dataset: str | Path, split: str = "train") -> dict:
+def build_index(dataset: str | Path, split: str = "train", hands: list[str] | None = None,
+                objects: list[str] | None = None) -> dict:
     """Arrays of the retrieval index (see the module docstring), one row per train sample."""
+    from dataset_tools.synth.dataset import load_dataset
     from mg_env.objects import load_asset
 
-    from .samples import load_samples
+    from .samples import make_samples
 
-    samples = load_samples(dataset, split)
+    samples = make_samples(load_dataset(dataset), split, hands, objects)
     if not samples:
         raise ValueError(f"dataset {dataset}: no {split!r} samples to retrieve from")
     objects = sorted({s.object_id for s in samples})

@@ -209,7 +209,7 @@ def train(args: Args) -> dict:
             opt.zero_grad()
             loss.backward()
             opt.step()
-            sums += [float(loss), float(recon), float(pts), float(kl)]
+            sums += [t.item() for t in (loss.detach(), recon.detach(), pts.detach(), kl.detach())]
             step += 1
             if args.max_steps is not None and step >= args.max_steps:
                 stop = True
