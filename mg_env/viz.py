@@ -1,11 +1,14 @@
-"""Headless pictures of a grasp: hand surface points coloured by finger, over the object cloud.
+"""Headless pictures of a grasp: `save_grasp_png` and `render_grasp_rgb` (what `env.render()` returns).
 
-Figures are drawn on matplotlib's Agg canvas directly (no pyplot, no global backend change), so
-this needs no display and no render device and leaves notebooks' inline backend alone; it is also
-what `render_mode="rgb_array"` returns.
+Both draw shaded renders (mg_env.render: the hand's geometry and the object's mesh, parts
+coloured, contacts marked by finger) when an OpenGL context can be made, and otherwise fall back,
+with a one-line warning, to the matplotlib picture below: hand surface points coloured by finger
+over the object cloud. Figures are drawn on matplotlib's Agg canvas directly (no pyplot, no global
+backend change), so they need no display and leave notebooks' inline backend alone.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -71,9 +74,42 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
 VIEWS = ((20, -60), (85, -90))  # (elevation, azimuth): an oblique view and a top view
 
 
+_warned = False
+
+
+def _shaded():
+    """mg_env.render when it can draw here, else None (warns once per process)."""
+    global _warned
+    from . import render
+
+    try:
+        render.gl()
+        return render
+    except render.RendererUnavailable as e:
+        if not _warned:
+            warnings.warn(f"mg_env.viz: no shaded renderer ({e}); drawing matplotlib point pictures instead",
+                          RuntimeWarning, stacklevel=3)
+            _warned = True
+        return None
+
+
 def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
-                   title: str = "") -> Path:
-    """Two views of the grasp side by side, as a PNG."""
+                   title: str = "", asset=None) -> Path:
+    """Three shaded views of the grasp side by side (object mesh when `asset` is given, else the
+    points), as a PNG; two matplotlib views when no renderer is available."""
+    path = Path(path)
+    R = _shaded()
+    if R is not None:
+        scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
+        wrist = grasp.to_matrix() if grasp is not None else None
+        R.save_png(R.render_views(scene, R.views_for(spec, wrist), title=title), path)
+        return path
+    return save_grasp_png_matplotlib(spec, grasp, points, path, title)
+
+
+def save_grasp_png_matplotlib(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None,
+                              path: str | Path, title: str = "") -> Path:
+    """Two views of the grasp side by side, as a PNG (points, matplotlib)."""
     fig = new_figure(figsize=(10, 5))
     for k, (elev, azim) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), k + 1, projection="3d")
@@ -85,8 +121,15 @@ def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | Non
     return path
 
 
-def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None) -> np.ndarray:
-    """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns)."""
+def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, asset=None,
+                     size: tuple[int, int] = (480, 480)) -> np.ndarray:
+    """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns): one shaded
+    front view, or the matplotlib picture when no renderer is available."""
+    R = _shaded()
+    if R is not None:
+        scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
+        _, elev, azim = R.views_for(spec, grasp.to_matrix() if grasp is not None else None)[0]
+        return R.annotate(R.render_view(scene, elev, azim, size), spec.title, scene.legend)
     fig = plot_grasp(spec, grasp, points, title=spec.title)
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
