@@ -4,22 +4,25 @@ Derived by code from the hand's collision geometry (`mg_env.hands.surface.hand_p
 hand-picked: a surface point of a finger link is "palm side" when its outward normal points the
 way the point moves when the fingers close (the hand's `squeeze` direction), i.e. the surface
 that meets the object. Palm points are those whose normal is within 45 deg of the approach axis.
-Candidates are thinned per link with farthest-point sampling. The result is stored as JSON in
-`assets/contact_candidates/<hand>.json` (regenerated when missing: `python -m
-dataset_tools.synth.contacts`).
+Candidates are thinned per link with farthest-point sampling. The result is stored as JSON: the
+built-in hands' files ship as package data in `mg_env/assets/contact_candidates/<hand>.json`
+(regenerate with `python -m dataset_tools.synth.contacts`); a hand without one (a newly added hand)
+is derived once and cached in `cache_dir("contact_candidates")`.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
 
+from mg_env.cache import cache_dir
 from mg_env.hands import HandSpec, get_hand
 from mg_env.hands.surface import hand_points
 
-ASSET_DIR = Path(__file__).resolve().parents[2] / "assets" / "contact_candidates"
+ASSET_DIR = files("mg_env").joinpath("assets", "contact_candidates")  # package data (a Traversable)
 PER_FINGER_LINK = 8  # candidates kept per finger link (DexGraspNet uses ~140 per hand)
 PER_PALM_LINK = 12
 MIN_ALIGN = 0.5  # cos(60 deg) between outward normal and closing motion
@@ -91,7 +94,7 @@ def derive(spec: HandSpec) -> ContactCandidates:
 
 
 def save(c: ContactCandidates, path: Path | None = None) -> Path:
-    path = Path(path) if path else ASSET_DIR / f"{c.hand}.json"
+    path = Path(path) if path else Path(str(ASSET_DIR.joinpath(f"{c.hand}.json")))
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {
         "hand": c.hand,
@@ -107,10 +110,14 @@ def save(c: ContactCandidates, path: Path | None = None) -> Path:
 
 def load_candidates(hand: str | HandSpec) -> ContactCandidates:
     spec = get_hand(hand)
-    path = ASSET_DIR / f"{spec.name}.json"
-    if not path.exists():
-        save(derive(spec), path)
-    doc = json.loads(path.read_text())
+    shipped = ASSET_DIR.joinpath(f"{spec.name}.json")
+    if shipped.is_file():
+        doc = json.loads(shipped.read_text())
+    else:
+        path = cache_dir("contact_candidates") / f"{spec.name}.json"
+        if not path.exists():
+            save(derive(spec), path)
+        doc = json.loads(path.read_text())
     cs = doc["candidates"]
     return ContactCandidates(spec.name, tuple(c["link"] for c in cs),
                              np.asarray([c["p"] for c in cs], dtype=np.float64),

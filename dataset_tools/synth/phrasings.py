@@ -1,7 +1,7 @@
 """The phrasing table: templates with {slots}, in JSON, user-extensible.
 
-Sources, merged in order (lists with the same key are concatenated): `assets/phrasings/*.json`
-(sorted by name), then the files named in the MG_PHRASINGS environment variable (os.pathsep
+Sources, merged in order (lists with the same key are concatenated): `mg_env/assets/phrasings/*.json`
+(package data, sorted by name), then the files named in the MG_PHRASINGS environment variable (os.pathsep
 separated), then `extra` paths passed by the caller.
 """
 from __future__ import annotations
@@ -9,20 +9,21 @@ from __future__ import annotations
 import json
 import os
 import string
+from importlib.resources import files
 from pathlib import Path
 
-PHRASING_DIR = Path(__file__).resolve().parents[2] / "assets" / "phrasings"
+PHRASING_DIR = files("mg_env").joinpath("assets", "phrasings")  # package data (a Traversable)
 KEYS = ("grasp_low", "grasp_mid", "grasp_high", "answer", "describe_q", "describe_a", "cross_hand")
 SLOTS = {"object", "hand", "part", "contacts", "parts", "n_parts", "grasp"}
 
 
 def load_phrasings(extra: list[str | Path] = ()) -> dict[str, list[str]]:
-    files = sorted(PHRASING_DIR.glob("*.json"))
-    files += [Path(p) for p in os.environ.get("MG_PHRASINGS", "").split(os.pathsep) if p]
-    files += [Path(p) for p in extra]
+    sources = sorted((f for f in PHRASING_DIR.iterdir() if f.name.endswith(".json")), key=lambda f: f.name)
+    sources += [Path(p) for p in os.environ.get("MG_PHRASINGS", "").split(os.pathsep) if p]
+    sources += [Path(p) for p in extra]
     table: dict[str, list[str]] = {k: [] for k in KEYS}
-    for f in files:
-        doc = json.loads(Path(f).read_text())
+    for f in sources:
+        doc = json.loads(f.read_text())
         for k, v in doc.items():
             if k.startswith("_"):
                 continue
