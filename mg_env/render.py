@@ -18,6 +18,7 @@ Coordinates are the object frame (+z up) unless poses say otherwise.
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -382,17 +383,28 @@ def font(size: int = 14) -> ImageFont.ImageFont:
 
 
 def annotate(img: np.ndarray, title: str = "", legend: dict[str, str] | None = None,
-             caption: str = "") -> np.ndarray:
-    """Title (top left), a colour legend (bottom left) and a caption (top right) drawn on `img`."""
+             caption: str = "", note: str = "", note_colour: tuple = (170, 30, 30)) -> np.ndarray:
+    """Title (top left), caption (top right, or below the title when both do not fit), a note
+    on the lines below (wrapped; e.g. the outcome of a trial) and a colour legend (bottom left)."""
     im = Image.fromarray(img)
     d = ImageDraw.Draw(im)
     fs = max(10, im.height // 36)
     f = font(fs)
+    y = 6
     if title:
-        d.text((8, 6), title, fill=(30, 30, 30), font=f)
+        d.text((8, y), title, fill=(30, 30, 30), font=f)
     if caption:
         w = d.textlength(caption, font=f)
-        d.text((im.width - w - 8, 6), caption, fill=(30, 30, 30), font=f)
+        if title and d.textlength(title, font=f) + w + 24 > im.width:
+            y += fs + 4
+            d.text((8, y), caption, fill=(30, 30, 30), font=f)
+        else:
+            d.text((im.width - w - 8, y), caption, fill=(30, 30, 30), font=f)
+    if note:
+        per_line = max(10, int((im.width - 16) / (0.55 * fs)))
+        for line in textwrap.wrap(note, per_line):
+            y += fs + 4
+            d.text((8, y), line, fill=note_colour, font=f)
     y = im.height - 8 - (fs + 4) * len(legend or {})
     for label, colour in (legend or {}).items():
         d.rectangle([8, y + 2, 8 + fs, y + 2 + fs], fill=tuple(int(255 * c) for c in rgb(colour)))
