@@ -16,6 +16,20 @@ from .hands import HandSpec, get_hand
 
 # Where a wrist may be, relative to the object centre. Generous for 3-30 cm objects.
 POSITION_LIMIT = 0.5  # m, per axis
+# Axis-angle components: a rotation vector of norm <= pi reaches every rotation (the action space's range).
+ROTATION_LIMIT = np.pi + 1e-6  # rad, per component (float32 rounding of pi allowed)
+
+
+def _real_array(value, field: str, flat: bool = True) -> np.ndarray:
+    """`value` as float64, refusing what is not real numbers (strings, complex, objects) with TypeError."""
+    try:
+        arr = np.asarray(value)
+    except Exception as e:  # ragged nested lists and the like
+        raise TypeError(f"{field} must be an array of real numbers: {e}") from None
+    if arr.dtype.kind not in "biuf":
+        raise TypeError(f"{field} must hold real numbers, got dtype {arr.dtype} ({type(value).__name__})")
+    arr = arr.astype(np.float64)
+    return arr.reshape(-1) if flat else arr
 
 
 @dataclass
@@ -27,9 +41,9 @@ class Grasp:
 
     def __post_init__(self) -> None:
         self.hand = get_hand(self.hand).name
-        self.position = np.asarray(self.position, dtype=np.float64).reshape(-1)
-        self.rotation = np.asarray(self.rotation, dtype=np.float64).reshape(-1)
-        self.joints = np.asarray(self.joints, dtype=np.float64).reshape(-1)
+        self.position = _real_array(self.position, "grasp.position")
+        self.rotation = _real_array(self.rotation, "grasp.rotation")
+        self.joints = _real_array(self.joints, "grasp.joints")
 
     @property
     def spec(self) -> HandSpec:
@@ -42,7 +56,7 @@ class Grasp:
     @classmethod
     def from_vector(cls, hand: str | HandSpec, v) -> "Grasp":
         spec = get_hand(hand)
-        v = np.asarray(v, dtype=np.float64)
+        v = _real_array(v, "grasp vector", flat=False)
         if v.ndim != 1 or v.shape[0] != spec.grasp_dim:
             raise ValueError(
                 f"grasp vector for hand {spec.name!r} must have length {spec.grasp_dim} "
@@ -81,6 +95,11 @@ class Grasp:
             if not np.all(np.isfinite(arr)):
                 bad = [i for i in range(n) if not np.isfinite(arr[i])]
                 raise ValueError(f"grasp.{name} has non-finite values (NaN/inf) at indices {bad}; all must be finite")
+        if np.any(np.abs(self.rotation) > ROTATION_LIMIT):
+            raise ValueError(
+                f"grasp.rotation {np.round(self.rotation, 4).tolist()} is outside the allowed range "
+                f"[-pi, pi] rad per component (axis-angle vector, object frame)"
+            )
         if np.any(np.abs(self.position) > POSITION_LIMIT):
             raise ValueError(
                 f"grasp.position {np.round(self.position, 4).tolist()} is outside the allowed range "

@@ -2,10 +2,23 @@
 
 `PhysicsConfig()` is the default; pass `physics=PhysicsConfig(...)` (or a dict of overrides) to
 `gymnasium.make(...)` to change it. Hand drive gains live in each `HandSpec.drive`.
+
+The default test (protocol "hold") credits holding only: after the hand closes on the floating
+object, a load of the object's weight pulls it along six directions of the HAND frame in turn
+(out of the palm first), each from the same closed state; the object must stay in the hand in all
+six. Why, measured on the reference grasps, open-palm carries and a 54-object build (see
+docs/physics.md, "Choosing the default test"):
+- "lift" (world-up lift, the old default) credited 14 of 18 palm-up open-hand carries; "hold"
+  rejects them all (a palm that faces up is pulled out of, whichever way the hand faces).
+- "hold" costs 6 x `load_time` of simulation after closing: with 0.3 s per direction a step costs
+  about as much as the old lift (0.35 s lift + 0.25 s hold) plus half.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
+
+GRAVITY = 9.81  # m/s^2; the protocols apply every load, gravity included, as a force on the object
 
 
 @dataclass(frozen=True)
@@ -20,38 +33,72 @@ class PhysicsConfig:
     # --- materials ---
     friction: float = 1.0  # static = dynamic; rubber-on-plastic order of magnitude (DexGraspNet uses 3)
     restitution: float = 0.0  # grasps should not bounce
-    contact_offset: float = 0.002  # m, PhysX starts generating contacts 2 mm before touching
-    rest_offset: float = 0.0
+
+    # --- contacts (every shape: hand links, object hulls, ground) ---
+    contact_offset: float = 0.002  # m, PhysX generates contacts when shapes are closer than the sum of
+    #                                their offsets (4 mm): enough look-ahead at 240 Hz, set on EVERY shape
+    #                                (SAPIEN's default of 1 cm on hand shapes reported "contacts" 12 mm away)
+    rest_offset: float = 0.0  # shapes rest exactly on their surfaces
+    touch_distance: float = 0.001  # m, a hand link TOUCHES the object when PhysX's separation of the pair
+    #                                is at most 1 mm; reported pairs farther apart do not count
+    max_initial_penetration: float = 0.003  # m, the ONE initial-penetration rule of the env and the dataset:
+    #                                         a grasp whose hand, placed at the grasp pose, is deeper than 3 mm
+    #                                         in the object's collision hulls fails (DexGraspBench allows 1 cm;
+    #                                         DexGraspNet 1 mm with exact SDFs; CoACD hulls bulge ~1-2 mm
+    #                                         over the mesh, so 1 mm would reject true surface contacts)
 
     # --- object ---
     object_height: float = 0.5  # m, object centre height above the ground at the start: the hand
     #                             never meets the ground, which is only there to catch dropped objects
-    object_max_mass: float = 1.0  # kg, sanity clamp on density * volume
+    #                             The object has its REAL mass (density x volume, no clamp): the hand's
+    #                             drive limits decide whether it can hold it. That is the test.
 
     # --- hand wrist (floating base: 3 prismatic + 3 revolute virtual joints) ---
     wrist_stiffness: float = 2e4  # N/m and Nm/rad: a 1 kg object moves the wrist < 1 mm
     wrist_damping: float = 2e2
     wrist_force_limit: float = 1e3
 
-    # --- protocol "lift" (seconds) ---
+    # --- approach and closing (every protocol) ---
     pregrasp_distance: float = 0.05  # m, the hand starts this far back along its approach axis
-    approach_time: float = 0.15
-    close_time: float = 0.25  # finger targets ramp from open to the grasp (a step target ejects objects)
-    squeeze_time: float = 0.10
+    approach_time: float = 0.15  # s
+    close_time: float = 0.25  # s, finger targets ramp from open to the grasp (a step target ejects objects)
+    squeeze_time: float = 0.10  # s
     squeeze_amount: float = 0.15  # rad past the grasp in the closing direction (m for the gripper: x0.1)
+
+    # --- protocol "hold" (default): loads along six hand-frame directions ---
+    load_g: float = 1.0  # load magnitude, in object weights (1 = gravity, as DexGraspNet's six directions)
+    load_time: float = 0.3  # s per direction; an object the hand does not hold leaves 2 cm in 0.07 s at 1 g
+    load_max_drift: float = 0.02  # m the object may move relative to the hand under each load
+    load_max_rotation: float = 0.35  # rad (20 deg) the object may turn relative to the hand under each load
+    #                                 (DexGraspBench 15 deg, Get a Grip 45 deg)
+
+    # --- protocol "lift" (legacy, NOT default: an open palm carrying the object passes it) ---
     lift_height: float = 0.20  # m
-    lift_time: float = 0.35
-    hold_time: float = 0.25
-
-    # --- protocol "six_directions" (DexGraspNet-style) ---
-    direction_time: float = 0.5  # s of gravity along each of +-x, +-y, +-z
-    direction_max_drift: float = 0.02  # m the object may move relative to the hand per direction
-
-    # --- success thresholds ---
+    lift_time: float = 0.35  # s
+    hold_time: float = 0.25  # s
     success_min_lift: float = 0.10  # m the object must rise (half the wrist lift)
     success_max_drift: float = 0.04  # m the object may move relative to the hand after closing
-    success_max_penetration: float = 0.01  # m of initial hand-object penetration at the grasp pose
-    #                                        (DexGraspBench: deeper than 1 cm is a failure)
+
+    # --- protocol "six_directions" (DexGraspNet: world axes, gravity-sized loads) ---
+    direction_time: float = 0.5  # s of gravity along each of +-x, +-y, +-z (world)
+    direction_max_drift: float = 0.02  # m the object may move relative to the hand per direction
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"physics.{f.name} must be a finite number, got {v!r}")
+            lo, lo_ok = _MIN.get(f.name, (0.0, False))
+            if v < lo or (v == lo and not lo_ok):
+                rel = ">=" if lo_ok else ">"
+                raise ValueError(f"physics.{f.name} must be {rel} {lo}, got {v!r}")
+        if self.control_hz > self.sim_hz:
+            raise ValueError(f"physics.control_hz ({self.control_hz}) must be <= sim_hz ({self.sim_hz})")
+        if self.rest_offset >= self.contact_offset:
+            raise ValueError(f"physics.rest_offset ({self.rest_offset}) must be < contact_offset ({self.contact_offset})")
+        if self.touch_distance > 2 * self.contact_offset:
+            raise ValueError(f"physics.touch_distance ({self.touch_distance}) must be <= 2 x contact_offset "
+                             f"({2 * self.contact_offset}): PhysX reports no pair farther apart")
 
     @property
     def substeps(self) -> int:
@@ -70,8 +117,19 @@ class PhysicsConfig:
             return cls()
         if isinstance(value, cls):
             return value
+        if not isinstance(value, dict):
+            raise TypeError(f"physics must be a PhysicsConfig or a dict of overrides, got {type(value).__name__}")
         known = {f.name for f in fields(cls)}
         bad = set(value) - known
         if bad:
             raise ValueError(f"physics: unknown parameter(s) {sorted(bad)}; allowed: {sorted(known)}")
         return replace(cls(), **value)
+
+
+# Lower bounds (value, inclusive?) of the parameters; every other parameter must be > 0.
+_MIN = {
+    "friction": (0.0, True), "restitution": (0.0, True), "rest_offset": (0.0, True), "touch_distance": (0.0, True),
+    "max_initial_penetration": (0.0, True), "object_height": (0.0, False), "pregrasp_distance": (0.0, True),
+    "squeeze_amount": (0.0, True), "load_g": (0.0, True), "solver_position_iterations": (1, True),
+    "solver_velocity_iterations": (0, True), "success_min_lift": (0.0, True), "lift_height": (0.0, True),
+}

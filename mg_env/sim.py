@@ -7,6 +7,8 @@ XYZ Euler angles), then the hand's own links. All of it goes through PhysX on th
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import sapien
 from sapien import physx
@@ -43,25 +45,55 @@ def _axis_frame(axis: np.ndarray) -> np.ndarray:
 
 def wrist_qpos(T_world: np.ndarray) -> np.ndarray:
     """The six virtual wrist joint values that put the hand root at world pose `T_world`."""
-    return np.concatenate([T_world[:3, 3], Rotation.from_matrix(T_world[:3, :3]).as_euler("XYZ")])
+    with warnings.catch_warnings():  # at gimbal lock scipy picks an equivalent triple: still exact
+        warnings.simplefilter("ignore", UserWarning)
+        euler = Rotation.from_matrix(T_world[:3, :3]).as_euler("XYZ")
+    return np.concatenate([T_world[:3, 3], euler])
 
 
 class GraspScene:
-    """One CPU PhysX scene holding one hand; objects are swapped in with `set_object`."""
+    """One CPU PhysX scene holding one hand and one object: the PhysX engine of the trial protocols.
+
+    It implements the engine interface that `mg_env.protocols` drives (documented there): teleports,
+    drive targets, `control_step(object_force)`, poses, contacts, state. The scene has no gravity:
+    the protocols apply every load, gravity included, as a force on the object. `reset()` rebuilds the
+    PhysX scene, so that a trial depends only on the grasp, the object and the parameters (PhysX keeps
+    contact and solver caches across teleports: equal grasps gave different drifts in one scene).
+    """
 
     def __init__(self, spec: HandSpec, physics: PhysicsConfig):
         self.spec, self.physics = spec, physics
+        self.asset: Asset | None = None
+        self.n_steps = 0
+        self._build()
+
+    def _build(self) -> None:
+        ph = self.physics
         self.scene = sapien.Scene([physx.PhysxCpuSystem()])
-        self.scene.set_timestep(1.0 / physics.sim_hz)
-        self.material = physx.PhysxMaterial(physics.friction, physics.friction, physics.restitution)
-        self.scene.add_ground(0.0, render=False, material=self.material)
+        self.scene.set_timestep(1.0 / ph.sim_hz)
+        self.material = physx.PhysxMaterial(ph.friction, ph.friction, ph.restitution)
+        ground = self.scene.add_ground(0.0, render=False, material=self.material)
+        self._set_offsets(ground.find_component_by_type(physx.PhysxRigidStaticComponent).collision_shapes)
         self.hand = self._build_hand()
         self.links = {l.name: l for l in self.hand.links}
         self.joints = self.hand.active_joints  # 6 wrist joints, then the tree's active joints
         self.object: physx.PhysxRigidDynamicComponent | None = None
         self.object_entity: sapien.Entity | None = None
-        self.asset: Asset | None = None
+        if self.asset is not None:
+            self.set_object(self.asset)
         self.park_hand()
+
+    def reset(self) -> None:
+        """A freshly built scene (same hand, same object): no state survives from earlier trials."""
+        self._build()
+
+    def close(self) -> None:
+        self.scene = self.hand = self.object = self.object_entity = None
+        self.links = {}
+
+    def _set_offsets(self, shapes) -> None:
+        for shape in shapes:
+            shape.contact_offset, shape.rest_offset = self.physics.contact_offset, self.physics.rest_offset
 
     # --- building ------------------------------------------------------------------------
     def _build_hand(self) -> physx.PhysxArticulation:
@@ -104,10 +136,12 @@ class GraspScene:
             lb.set_mass_and_inertia(mass, sapien.Pose(link.com.astype(np.float32)),
                                     np.maximum(np.asarray(link.inertia, dtype=np.float32), 1e-7))
         art = b.build(fix_root_link=True)
+        for link in art.links:
+            self._set_offsets(link.collision_shapes)
         art.set_solver_position_iterations(ph.solver_position_iterations)
         art.set_solver_velocity_iterations(ph.solver_velocity_iterations)
         for link in art.links:
-            link.disable_gravity = True  # the hand is held by its wrist; only the object feels gravity
+            link.disable_gravity = True  # the hand is held by its wrist; loads act on the object only
         for k, joint in enumerate(art.active_joints):
             if k < 6:
                 joint.set_drive_properties(ph.wrist_stiffness, ph.wrist_damping, ph.wrist_force_limit, "force")
@@ -131,20 +165,18 @@ class GraspScene:
             lb.add_convex_collision_from_file(g.mesh_path, _pose(pose), tuple(float(s) for s in g.size), material=m)
 
     def set_object(self, asset: Asset) -> None:
-        """Put `asset` in the scene (replacing the previous one) with its hulls and its mass."""
+        """Put `asset` in the scene (replacing the previous one) with its hulls and its real mass."""
         if self.object_entity is not None:
             self.scene.remove_entity(self.object_entity)
-        ph = self.physics
         body = physx.PhysxRigidDynamicComponent()
         for hull in asset.collision_hulls:
             shape = physx.PhysxCollisionShapeConvexMesh(np.asarray(hull, dtype=np.float32),
                                                         np.ones(3, dtype=np.float32), self.material)
             shape.set_collision_groups(OBJECT_COLLISION_GROUPS)
-            shape.contact_offset, shape.rest_offset = ph.contact_offset, ph.rest_offset
             body.attach(shape)
-        mass = min(asset.mass, ph.object_max_mass)
-        inertia = asset.inertia * (mass / asset.mass)
-        evals, evecs = np.linalg.eigh(inertia)
+        self._set_offsets(body.collision_shapes)
+        mass = float(asset.mass)
+        evals, evecs = np.linalg.eigh(asset.inertia)
         if np.linalg.det(evecs) < 0:
             evecs[:, 0] *= -1
         body.mass = mass
@@ -155,7 +187,11 @@ class GraspScene:
         entity.name = asset.object_id
         entity.add_component(body)
         self.scene.add_entity(entity)
+        body.disable_gravity = True  # the protocols apply the object's weight as a force
         self.object, self.object_entity, self.asset = body, entity, asset
+
+    def object_mass(self) -> float:
+        return float(self.object.mass)
 
     # --- state ---------------------------------------------------------------------------
     @property
@@ -164,6 +200,8 @@ class GraspScene:
         return np.array([0.0, 0.0, self.physics.object_height])
 
     def place_object(self, pose: np.ndarray | None = None, gravity: bool = False) -> None:
+        """Teleport the object (default: upright at `object_origin`) at rest. `gravity` is for scenes
+        outside the protocols (objects resting on the ground); the protocols apply loads as forces."""
         T = np.eye(4)
         T[:3, 3] = self.object_origin
         self.object.entity_pose = _pose(T if pose is None else pose)
@@ -191,14 +229,15 @@ class GraspScene:
         q = np.concatenate([wrist_qpos(T_world), tree_q]).astype(np.float32)
         self.hand.set_qpos(q)
         self.hand.set_qvel(np.zeros_like(q))
-        self.set_targets(q)
+        self._drive_to(q)
 
-    def set_targets(self, q: np.ndarray) -> None:
+    def set_targets(self, T_world: np.ndarray, tree_q: np.ndarray) -> None:
+        """Drive targets: the wrist towards world pose `T_world`, tree joints towards `tree_q`."""
+        self._drive_to(np.concatenate([wrist_qpos(T_world), tree_q]))
+
+    def _drive_to(self, q: np.ndarray) -> None:
         for joint, t in zip(self.joints, q):
             joint.set_drive_target(float(t))
-
-    def hand_targets(self, T_world: np.ndarray, tree_q: np.ndarray) -> np.ndarray:
-        return np.concatenate([wrist_qpos(T_world), tree_q])
 
     def object_pose(self) -> np.ndarray:
         return self.object.entity_pose.to_transformation_matrix()
@@ -206,12 +245,52 @@ class GraspScene:
     def link_pose(self, name: str) -> np.ndarray:
         return self.links[name].entity_pose.to_transformation_matrix()
 
-    def step(self, n: int = 1) -> None:
+    def step(self, n: int = 1, object_force: np.ndarray | None = None) -> None:
+        """`n` PhysX steps; `object_force` (N, world) acts on the object's centre of mass in each."""
+        f = None if object_force is None else np.asarray(object_force, dtype=np.float32)
         for _ in range(n):
+            if f is not None:
+                self.object.add_force_torque(f, np.zeros(3, dtype=np.float32))
             self.scene.step()
+        self.n_steps += n
 
-    def hand_object_contacts(self, min_impulse: float = 0.0) -> list[tuple[str, float, float]]:
-        """(hand link, min separation (m, negative = penetration), total impulse) per touching link."""
+    def control_step(self, object_force: np.ndarray | None = None) -> None:
+        """One control period (1 / control_hz) with the current drive targets."""
+        self.step(self.physics.substeps, object_force)
+
+    def probe_contacts(self) -> list[tuple[str, float, float]]:
+        """Contacts of the hand and the object as they are placed now, nothing moved: the object is
+        kinematic for one PhysX step (PhysX reports contacts only after a step)."""
+        self.object.kinematic = True
+        self.object.kinematic_target = self.object.entity_pose
+        self.scene.step()
+        self.n_steps += 1
+        contacts = self.hand_object_contacts()
+        self.object.kinematic = False
+        return contacts
+
+    def tree_q(self) -> np.ndarray:
+        return np.asarray(self.hand.get_qpos()[6:], dtype=np.float64)
+
+    def get_state(self) -> tuple:
+        o = self.object
+        return (self.hand.get_qpos(), self.hand.get_qvel(), [j.get_drive_target() for j in self.joints],
+                o.entity_pose, o.linear_velocity, o.angular_velocity)
+
+    def set_state(self, state: tuple) -> None:
+        qpos, qvel, targets, pose, v, w = state
+        self.hand.set_qpos(qpos)
+        self.hand.set_qvel(qvel)
+        for joint, t in zip(self.joints, targets):
+            joint.set_drive_target(t)
+        self.object.entity_pose = pose
+        self.object.linear_velocity, self.object.angular_velocity = v, w
+        self.object.wake_up()
+
+    def hand_object_contacts(self) -> list[tuple[str, float, float]]:
+        """(hand link, min separation (m, negative = penetration), total impulse) per link that PhysX
+        reports near the object (closer than the two contact offsets); `mg_env.protocols` decides
+        which of them touch."""
         out: dict[str, list[float]] = {}
         obj = self.object
         for c in self.scene.get_contacts():
@@ -231,4 +310,4 @@ class GraspScene:
             rec = out.setdefault(other.name, [np.inf, 0.0])
             rec[0] = min(rec[0], sep)
             rec[1] += imp
-        return [(k, v[0], v[1]) for k, v in out.items() if v[1] >= min_impulse or v[0] < 0]
+        return [(k, v[0], v[1]) for k, v in out.items()]

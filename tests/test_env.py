@@ -1,4 +1,6 @@
-"""The grasp-and-lift env: gymnasium compliance, physics verdicts, bad input, determinism."""
+"""The grasp env: gymnasium compliance, the honest physics verdicts, bad input, determinism."""
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -7,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 import mg_env
 from mg_env import Grasp
 from mg_env.objects import PRIMITIVES
-from mg_env.reference_grasps import far_away, good_grasps, open_hand, wrist_inside
+from mg_env.reference_grasps import carry_grasps, far_away, good_grasps, open_hand, panda_top_down, rotated_about_z, wrist_inside
 
 HANDS = ["allegro", "shadow", "panda"]
 GOOD = good_grasps()
@@ -30,7 +32,7 @@ def get_dim(hand):
 
 
 @pytest.mark.parametrize("hand", HANDS)
-def test_good_grasp_lifts(hand):
+def test_good_grasp_holds(hand):
     obj, g = GOOD[hand]
     env = make(hand, obj)
     obs, _ = env.reset(seed=0)
@@ -38,12 +40,23 @@ def test_good_grasp_lifts(hand):
     _, reward, terminated, truncated, info = env.step(g)
     assert terminated and not truncated
     assert reward == 1.0, info
-    assert info["failure"] == ""
-    assert info["lift_height"] > 0.15 and info["drift"] < 0.02
+    assert info["protocol"] == "hold" and info["failure"] == ""
+    assert info["directions_tested"] == 6 and info["drift"] < 0.02
+    assert info["max_penetration"] <= env.unwrapped.physics.max_initial_penetration
     assert info["n_contacts"] >= 2 and len(info["fingers_in_contact"]) >= 2
     # the vector form is the same action
     _, reward_v, *_ = env.step(g.to_vector())
     assert reward_v == 1.0
+
+
+@pytest.mark.parametrize("hand", ["allegro", "shadow"])
+def test_rotations_about_the_cylinder_axis_hold(hand):
+    obj, g = GOOD[hand]
+    env = make(hand, obj, metrics=None)
+    env.reset(seed=0)
+    for angle in (np.pi / 2, np.pi, 3 * np.pi / 2):
+        _, reward, _, _, info = env.step(rotated_about_z(g, angle))
+        assert reward == 1.0, (angle, info["failure"])
 
 
 @pytest.mark.parametrize("hand", HANDS)
@@ -55,10 +68,75 @@ def test_bad_grasps_fail(hand, spoil):
     _, reward, _, _, info = env.step(spoil(g))
     assert reward == 0.0 and not info["success"], info
     if spoil is far_away:
-        assert info["n_contacts"] == 0 and info["lift_height"] < 0.01
-        assert info["failure"] == "no hand contact at the end"
+        assert info["n_contacts"] == 0
+        assert info["failure"] == "no hand link touches the object after closing"
     if spoil is wrist_inside:  # starts deep inside the object: penetration says so
         assert info["max_penetration"] > 0.01 and info["failure"].startswith("initial penetration")
+
+
+@pytest.mark.parametrize("hand", HANDS)
+def test_palm_up_carries_fail(hand):
+    """An open hand under the object, palm up, 0.5-2 cm below it: the legacy "lift" test credits
+    such carries (bench/carries.py), the default test must not."""
+    grasps = carry_grasps(hand, "cube_4cm")[::4]  # 5 of the 27 placements, across offsets and gaps
+    env = make(hand, "cube_4cm", metrics=None)
+    env.reset(seed=0)
+    for g in grasps:
+        _, reward, _, _, info = env.step(g)
+        assert reward == 0.0, info
+
+
+def test_legacy_lift_credits_a_carry_that_hold_rejects():
+    """The reason "hold" is the default: the same open-palm carry passes "lift"."""
+    grasps = carry_grasps("allegro", "cube_4cm")
+    lift = make("allegro", "cube_4cm", metrics=None, protocol="lift")
+    lift.reset(seed=0)
+    credited = [g for g in grasps if lift.step(g)[1] == 1.0]
+    assert credited, "expected the legacy lift to credit at least one open-palm carry"
+    hold = make("allegro", "cube_4cm", metrics=None)
+    hold.reset(seed=0)
+    assert all(hold.step(g)[1] == 0.0 for g in credited)
+
+
+@pytest.mark.parametrize("hand", ["allegro", "shadow"])
+def test_starting_inside_the_hulls_fails(hand):
+    """The reference grasp with its fingers closed 0.3 rad further, into the cylinder: deeper than
+    the 3 mm rule, so it fails on penetration although physics could hold it."""
+    obj, g = GOOD[hand]
+    env = make(hand, obj, metrics=None)
+    env.reset(seed=0)
+    deeper = Grasp(hand, g.position, g.rotation, mg_env.get_hand(hand).closed_pose(g.joints, 0.3))
+    _, reward, _, _, info = env.step(deeper)
+    assert info["max_penetration"] > env.unwrapped.physics.max_initial_penetration
+    assert reward == 0.0 and info["failure"].startswith("initial penetration")
+
+
+def test_heavy_object_is_not_held():
+    """Real mass, no clamp: the Panda's fingers (force limit) cannot hold a 4 cm cube of 20 kg."""
+    obj, g = GOOD["panda"]
+    from mg_env.objects import load_asset
+
+    light = make("panda", obj, metrics=None)
+    light.reset(seed=0)
+    assert light.step(g)[1] == 1.0
+    env = make("panda", obj, metrics=None)
+    env.reset(seed=0)
+    asset = load_asset(obj)
+    heavy = dataclasses.replace(asset, density=20.0 / asset.volume, hulls=asset.collision_hulls)
+    env.unwrapped.sim.set_object(heavy)
+    env.unwrapped.asset = heavy
+    _, reward, _, _, info = env.step(g)
+    assert info["object_mass"] == pytest.approx(20.0)
+    assert reward == 0.0 and "under the load" in info["failure"], info
+
+
+def test_touching_means_within_a_millimetre():
+    """A gripper closing to 5 mm short of the cube's faces on each side touches nothing."""
+    env = make("panda", "cube_4cm", metrics=None, physics={"squeeze_amount": 0.0})
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(panda_top_down(0.05))  # pads 5 mm from each face, no squeeze
+    assert reward == 0.0 and info["n_contacts"] == 0
+    assert info["failure"] == "no hand link touches the object after closing"
 
 
 def test_six_directions_protocol():
@@ -68,20 +146,26 @@ def test_six_directions_protocol():
     _, r_good, _, _, info = env.step(g)
     assert r_good == 1.0 and len(info["direction_drifts"]) == 6
     _, r_far, _, _, info = env.step(far_away(g))
-    assert r_far == 0.0 and max(info["direction_drifts"]) > 0.1
+    assert r_far == 0.0
 
 
-def test_determinism():
-    obj, g = GOOD["allegro"]
-    results = []
-    for _ in range(2):
-        env = make("allegro", obj)
-        env.reset(seed=3)
-        results.append(env.step(g)[4])
-        results.append(env.step(g)[4])  # and again in the same env
-    keys = ["success", "lift_height", "drift", "max_penetration", "contact_links"]
-    for r in results[1:]:
-        assert [r[k] for k in keys] == [results[0][k] for k in keys]
+@pytest.mark.parametrize("hand", HANDS)
+def test_determinism_within_one_env(hand):
+    """Equal seed + equal grasp -> equal info in one env, across resets and other grasps between."""
+    obj, g = GOOD[hand]
+    rng = np.random.default_rng(1)
+    grasps = [Grasp(hand, g.position + rng.normal(0, 0.004, 3), g.rotation, g.joints) for _ in range(3)]
+    env = make(hand, obj, metrics=None)
+    first = []
+    for gi in grasps:
+        env.reset(seed=0)
+        first.append(env.step(gi)[4])
+    for gi, ref in zip(reversed(grasps), reversed(first)):
+        env.reset(seed=0)
+        assert env.step(gi)[4] == ref
+    fresh = make(hand, obj, metrics=None)
+    fresh.reset(seed=0)
+    assert fresh.step(grasps[0])[4] == first[0]
 
 
 def test_reset_samples_objects_and_instruction():

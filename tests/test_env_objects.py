@@ -33,7 +33,7 @@ def test_object_rests_on_ground(object_id):
     asset = load_asset(object_id)
     body = env.sim.object
     assert len(body.collision_shapes) == len(asset.collision_hulls)
-    assert body.mass == pytest.approx(min(asset.mass, env.physics.object_max_mass), rel=1e-4)
+    assert body.mass == pytest.approx(asset.mass, rel=1e-4)  # the real mass, no clamp
     T0 = env.sim.rest_on_ground()
     env.sim.step(int(env.physics.sim_hz))  # 1 s
     T1 = env.sim.object_pose()
@@ -47,7 +47,7 @@ def test_library_object_grasped_through_env():
 
     width = float(load_asset("carton_001").extents[1])  # the gripper closes along the object's y
     assert width < 0.07
-    grasp = panda_top_down(width + 0.01)
+    grasp = panda_top_down(width + 0.005)
     env = gym.make(mg_env.env_id("panda", "carton_001"))
     env.reset(seed=0)
     _, reward, _, _, info = env.step(grasp)

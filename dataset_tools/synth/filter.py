@@ -1,10 +1,10 @@
 """Physics filter: every candidate grasp goes through `env.step(grasp)`.
 
-A grasp is kept when the env reports success (lifted 20 cm, held, see mg_env.physics) AND the
-initial hand-object penetration reported by the env (`info["max_penetration"]`, PhysX contact
-separation at the grasp pose) is below MAX_PENETRATION (3 mm; the env's own limit is 1 cm,
-DexGraspNet uses 1 mm with exact SDFs). Grasp vectors are rounded to DECIMALS before the test, so
-the stored vector, the tested vector and the conversation text are the same numbers.
+A grasp is kept exactly when the env reports success with its default test (held against loads in
+six hand-frame directions, initial penetration <= `PhysicsConfig.max_initial_penetration`: one
+rule for the env and the dataset, see mg_env.physics). Grasp vectors are rounded to DECIMALS
+before the test, so the stored vector, the tested vector and the conversation text are the same
+numbers.
 """
 from __future__ import annotations
 
@@ -13,10 +13,9 @@ import numpy as np
 from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.grasp import Grasp
 
-MAX_PENETRATION = 0.003  # m
 DECIMALS = 5  # 0.01 mm / 1e-5 rad
-INFO_KEYS = ("success", "lift_height", "drift", "max_penetration", "n_contacts", "fingers_in_contact",
-             "contact_links", "clipped_joints")
+INFO_KEYS = ("success", "failure", "lift_height", "drift", "rotation", "max_penetration", "n_contacts",
+             "fingers_in_contact", "contact_links", "clipped_joints", "closed_grasp")
 
 
 def rounded(g: Grasp) -> Grasp:
@@ -27,10 +26,9 @@ def rounded(g: Grasp) -> Grasp:
 class PhysicsFilter:
     """One env (one SAPIEN scene) per filter; a fresh filter per shard keeps shards independent."""
 
-    def __init__(self, hand: str, object_id: str, max_penetration: float = MAX_PENETRATION):
-        self.env = MultiGraspEnv(hand=hand, objects=[object_id])
+    def __init__(self, hand: str, object_id: str, **env_kwargs):
+        self.env = MultiGraspEnv(hand=hand, objects=[object_id], metrics=None, **env_kwargs)
         self.env.reset(seed=0, options={"object": object_id})
-        self.max_penetration = max_penetration
         self.n_tested = self.n_success = self.n_kept = 0
 
     def test(self, grasp: Grasp) -> tuple[bool, Grasp, dict]:
@@ -40,7 +38,7 @@ class PhysicsFilter:
         _, reward, _, _, info = self.env.step(g)
         self.n_tested += 1
         self.n_success += int(reward > 0)
-        keep = bool(info["success"]) and info["max_penetration"] <= self.max_penetration
+        keep = bool(info["success"])
         self.n_kept += int(keep)
         rec = {k: info[k] for k in INFO_KEYS if k in info}
         rec = {k: (float(v) if isinstance(v, (np.floating, float)) else v) for k, v in rec.items()}

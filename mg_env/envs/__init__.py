@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-PROTOCOLS = ("lift", "six_directions")
+from ..protocols import PROTOCOLS
 
 
 def __getattr__(name: str):

@@ -1,0 +1,237 @@
+"""The grasp trial: one function per protocol, written against a small engine interface.
+
+Every protocol starts the same way (`place_and_close`): the hand is placed at the grasp to measure
+initial penetration, then teleported to a pre-grasp backed off along its approach axis with the
+fingers open; the wrist moves to the grasp, the fingers close on ramped targets and squeeze a
+little further, with the object floating. Then a protocol loads the object and judges:
+
+- "hold" (default): the object's weight pulls it along the six axes of the HAND (wrist) frame in
+  turn, out of the palm first, each from the same closed state. Success: in every direction the
+  object moves less than `load_max_drift` and turns less than `load_max_rotation` relative to the
+  hand, and is still touched. A palm that merely carries the object fails, whichever way it faces.
+- "six_directions" (DexGraspNet): the same loads along the six WORLD axes, drift only.
+- "lift" (legacy, credits carries): gravity down, the wrist lifts `lift_height` and holds.
+
+The engine ("scene") interface, implemented by `mg_env.sim.GraspScene` (PhysX) and by
+`mg_env.engines.mujoco.MujocoScene`: `spec`, `physics`, `object_origin`, `reset()`, `set_object(asset)`,
+`object_mass()`, `place_object(pose=None)`, `set_hand(T_world, tree_q)`, `set_targets(T_world, tree_q)`,
+`control_step(object_force=None)`, `n_steps` (engine steps so far), `object_pose()`, `link_pose(name)`,
+`tree_q()` (tree joint positions, `HandSpec.tree.active_joint_names` order),
+`hand_object_contacts() -> [(link, separation m, force)]`, `probe_contacts()` (the same for the hand
+and object as placed, nothing moved), `get_state()`, `set_state(state)`, `close()`.
+The engine has no gravity: every load, gravity included, is a force on the object's centre of mass.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .grasp import Grasp
+from .hands import HandSpec
+from .physics import GRAVITY, PhysicsConfig
+
+PROTOCOLS = ("hold", "six_directions", "lift")
+DEFAULT_PROTOCOL = "hold"
+_AXES = np.eye(3)
+_AXIS_NAMES = ("x", "y", "z")
+WORLD_DIRECTIONS = [(s * _AXES[i], f"world {'+' if s > 0 else '-'}{_AXIS_NAMES[i]}") for i in range(3) for s in (1, -1)]
+
+
+@dataclass
+class Trial:
+    """What one trial needs, and what it has measured so far."""
+
+    scene: object
+    spec: HandSpec
+    physics: PhysicsConfig
+    grasp: Grasp
+    frames: list | None = None  # recorded poses, when asked for
+    periods: int = 0  # control periods simulated
+    T_grasp: np.ndarray = field(init=False)
+    q_squeeze: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        T_obj = np.eye(4)
+        T_obj[:3, 3] = self.scene.object_origin
+        self.T_grasp = T_obj @ self.grasp.to_matrix()
+        self.q_squeeze = self.spec.closed_pose(self.grasp.joints, self.physics.squeeze_amount)
+
+    @property
+    def hand_link(self) -> str:
+        return self.spec.tree.root
+
+    def drive(self, T_wrist: np.ndarray, q: np.ndarray, phase: str, force: np.ndarray | None = None) -> None:
+        """Targets for one control period, then the period itself (and a recorded frame)."""
+        self.scene.set_targets(T_wrist, self.spec.tree_qpos(q))
+        self.hold_still(phase, force)
+
+    def hold_still(self, phase: str, force: np.ndarray | None = None) -> None:
+        self.scene.control_step(force)
+        self.periods += 1
+        if self.frames is not None:
+            self.record(phase)
+
+    def record(self, phase: str) -> None:
+        s = self.scene
+        self.frames.append({"t": len(self.frames) / self.physics.control_hz, "phase": phase,
+                            "object": s.object_pose(), "links": {n: s.link_pose(n) for n in self.spec.tree.links}})
+
+    def relative_pose(self) -> np.ndarray:
+        """Object pose in the hand (wrist link) frame."""
+        return np.linalg.inv(self.scene.link_pose(self.hand_link)) @ self.scene.object_pose()
+
+    def touching(self) -> list[str]:
+        """Hand links within `touch_distance` of the object, sorted."""
+        d = self.physics.touch_distance
+        return sorted(l for l, sep, _ in self.scene.hand_object_contacts() if sep <= d)
+
+
+def _lerp(a: np.ndarray, b: np.ndarray, n: int):
+    for k in range(1, n + 1):
+        yield a + (b - a) * (k / n)
+
+
+def motion(start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
+    """(distance m, angle rad) between two object-in-hand poses."""
+    drift = float(np.linalg.norm(end[:3, 3] - start[:3, 3]))
+    c = (np.trace(start[:3, :3].T @ end[:3, :3]) - 1.0) / 2.0
+    return drift, float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def place_and_close(t: Trial) -> dict:
+    """Initial penetration at the grasp pose, then approach, ramped close and squeeze."""
+    s, spec, ph = t.scene, t.spec, t.physics
+    s.place_object()
+    s.set_hand(t.T_grasp, spec.tree_qpos(t.grasp.joints))
+    initial = s.probe_contacts()
+    max_pen = max([0.0] + [-sep for _, sep, _ in initial])
+    initial_links = sorted(l for l, sep, _ in initial if sep <= ph.touch_distance)
+
+    approach_world = t.T_grasp[:3, :3] @ np.asarray(spec.approach)
+    T_pre = t.T_grasp.copy()
+    T_pre[:3, 3] -= approach_world * ph.pregrasp_distance
+    q_open = spec.opened_pose(t.grasp.joints)
+    s.place_object()
+    s.set_hand(T_pre, spec.tree_qpos(q_open))
+    if t.frames is not None:
+        t.record("pre-grasp")
+    for p in _lerp(T_pre[:3, 3], t.T_grasp[:3, 3], ph.steps(ph.approach_time)):
+        T = t.T_grasp.copy()
+        T[:3, 3] = p
+        t.drive(T, q_open, "approach")
+    for q in _lerp(q_open, t.grasp.joints, ph.steps(ph.close_time)):
+        t.drive(t.T_grasp, q, "close")
+    for q in _lerp(t.grasp.joints, t.q_squeeze, ph.steps(ph.squeeze_time)):
+        t.drive(t.T_grasp, q, "squeeze")
+    return {"max_penetration": float(max_pen), "initial_contact_links": initial_links,
+            "closed_contact_links": t.touching()}
+
+
+def hand_directions(t: Trial) -> list[tuple[np.ndarray, str]]:
+    """The six wrist-frame axes in world coordinates, out of the palm first, into the palm last."""
+    R = t.T_grasp[:3, :3]
+    a = np.asarray(t.spec.approach, dtype=np.float64)
+    k = int(np.argmax(np.abs(a)))
+    out = [(R @ a, f"out of the palm (wrist {'+' if a[k] > 0 else '-'}{_AXIS_NAMES[k]})")]
+    for i in range(3):
+        if i != k:
+            out += [(s * R[:, i], f"wrist {'+' if s > 0 else '-'}{_AXIS_NAMES[i]}") for s in (1, -1)]
+    out.append((-R @ a, f"into the palm (wrist {'-' if a[k] > 0 else '+'}{_AXIS_NAMES[k]})"))
+    return out
+
+
+def load_test(t: Trial, directions, check_rotation: bool, stop_at_failure: bool) -> tuple[list, dict]:
+    """Each load from the same closed state; returns (checks, info)."""
+    s, ph = t.scene, t.physics
+    closed = s.get_state()
+    start = t.relative_pose()
+    weight = ph.load_g * s.object_mass() * GRAVITY
+    seconds = ph.load_time if check_rotation else ph.direction_time
+    max_drift = ph.load_max_drift if check_rotation else ph.direction_max_drift
+    checks, drifts, turns = [], [], []
+    for d, label in directions:
+        s.set_state(closed)
+        for _ in range(ph.steps(seconds)):
+            t.hold_still(f"load {label}", weight * d)
+        drift, turn = motion(start, t.relative_pose())
+        drifts.append(drift)
+        turns.append(turn)
+        ok = [(drift <= max_drift, f"object slipped {drift * 100:.1f} cm under the load {label}")]
+        if check_rotation:
+            ok.append((turn <= ph.load_max_rotation, f"object turned {np.degrees(turn):.0f} deg under the load {label}"))
+        ok.append((bool(t.touching()), f"hand lost the object under the load {label}"))
+        checks += ok
+        if stop_at_failure and not all(c for c, _ in ok):
+            break
+    info = {"direction_drifts": drifts, "direction_rotations": turns, "drift": max(drifts),
+            "rotation": max(turns), "lift_height": 0.0, "directions_tested": len(drifts)}
+    return checks, info
+
+
+def hold(t: Trial) -> tuple[list, dict]:
+    return load_test(t, hand_directions(t), check_rotation=True, stop_at_failure=True)
+
+
+def six_directions(t: Trial) -> tuple[list, dict]:
+    return load_test(t, WORLD_DIRECTIONS, check_rotation=False, stop_at_failure=False)
+
+
+def lift(t: Trial) -> tuple[list, dict]:
+    """Legacy: world gravity on, the wrist rises. An open palm under the object passes it."""
+    s, ph = t.scene, t.physics
+    start, z0 = t.relative_pose(), s.object_pose()[2, 3]
+    gravity = np.array([0.0, 0.0, -s.object_mass() * GRAVITY])
+    n = ph.steps(ph.lift_time)
+    T = t.T_grasp.copy()
+    for k in range(1, n + 1):
+        T[2, 3] = t.T_grasp[2, 3] + ph.lift_height * k / n
+        t.drive(T, t.q_squeeze, "lift", gravity)
+    for _ in range(ph.steps(ph.hold_time)):
+        t.hold_still("hold", gravity)
+    rise = float(s.object_pose()[2, 3] - z0)
+    drift, turn = motion(start, t.relative_pose())
+    checks = [(bool(t.touching()), "no hand contact at the end"),
+              (rise >= ph.success_min_lift, f"object rose {rise * 100:.1f} cm < {ph.success_min_lift * 100:.0f} cm"),
+              (drift <= ph.success_max_drift, f"object slipped {drift * 100:.1f} cm in the hand")]
+    return checks, {"lift_height": rise, "drift": drift, "rotation": turn}
+
+
+RUNNERS = {"hold": hold, "six_directions": six_directions, "lift": lift}
+
+
+def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: list | None = None) -> dict:
+    """One physical trial of a validated `grasp` on the scene's object; returns the env's `info`."""
+    if protocol not in RUNNERS:
+        raise ValueError(f"protocol {protocol!r} is not one of {PROTOCOLS}")
+    spec, ph = scene.spec, scene.physics
+    t = Trial(scene, spec, ph, grasp, frames)
+    n0 = scene.n_steps
+    placed = place_and_close(t)
+    closed = Grasp.from_matrix(spec, np.linalg.inv(scene.object_pose()) @ scene.link_pose(t.hand_link),
+                               spec.grasp_joints(scene.tree_q()))
+    checks, info = RUNNERS[protocol](t)
+    pen = placed["max_penetration"]
+    first = [(pen <= ph.max_initial_penetration,
+              f"initial penetration {pen * 1000:.1f} mm > {ph.max_initial_penetration * 1000:.1f} mm")]
+    if protocol != "lift":  # the legacy lift, as it always was, asks for contact at the end only
+        first.append((bool(placed["closed_contact_links"]), "no hand link touches the object after closing"))
+    checks = first + checks
+    failure = next((why for ok, why in checks if not ok), "")
+    end = t.touching()
+    steps = scene.n_steps - n0
+    info.update(placed)
+    info.update(
+        protocol=protocol,
+        success=not failure,
+        failure=failure,  # "" on success, else the first failed check, in words
+        n_contacts=len(end),
+        contact_links=end,
+        fingers_in_contact=sorted({spec.finger_of_link(l) for l in end}),
+        closed_fingers=sorted({spec.finger_of_link(l) for l in placed["closed_contact_links"]}),
+        closed_grasp=[float(x) for x in closed.to_vector()],  # the hand as closed, in the object frame
+        object_mass=float(scene.object_mass()),
+        sim_steps=int(steps),  # engine steps
+        sim_time=t.periods / ph.control_hz,  # simulated seconds
+    )
+    return info
