@@ -51,7 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
     p.add_argument("--limit", type=int, default=None, help="at most N samples per hand (seeded subset)")
     p.add_argument("--seed", type=int, default=0, help="subset and per-sample agent seeds")
-    p.add_argument("--protocol", default="lift", help="env protocol (the default is the honest test)")
+    p.add_argument("--protocol", default=None, help="env protocol (default: the env's own, the honest test)")
+    p.add_argument("--num-envs", type=int, default=1, help="envs side by side through mg_env.make_vec (processes)")
     p.add_argument("--name", default=None, help="row name in the tables (default: the agent name)")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
@@ -125,57 +126,146 @@ def check_run_config(out: Path, config: dict) -> None:
         atomic_write_json(p, config)
 
 
-# --- the loop ----------------------------------------------------------------------------------------
-def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0, protocol: str = "lift",
-             name: str | None = None, config: dict | None = None, progress: bool = True) -> dict:
-    """Judge `agent` on `samples` through env.step, append records to out/records.jsonl, write the
-    summary files and return the summary."""
-    from tqdm import tqdm
+# --- the judges: one env, or several through mg_env.make_vec ------------------------------------------
+class EnvJudge:
+    """One in-process env per hand: reset to the sample's object + instruction, step its grasp."""
 
-    from mg_env.envs.grasp_env import MultiGraspEnv
+    def __init__(self, hand: str, objects: list[str], protocol: str | None):
+        from mg_env.envs.grasp_env import MultiGraspEnv
+
+        self.env = MultiGraspEnv(hand=hand, objects=objects, **({"protocol": protocol} if protocol else {}))
+        self.protocol = self.env.protocol
+
+    def observe(self, sample: Sample, seed: int) -> dict:
+        return self.env.reset(seed=seed, options={"object": sample.object_id, "instruction": sample.instruction})[0]
+
+    def judge(self, object_id: str, grasps: list[Grasp]) -> list[dict]:
+        infos = []
+        for g in grasps:  # env.step after env.step runs a fresh trial on the same object
+            info = self.env.step(g)[4]
+            info["sim_wall_s"] = self.env.last_wall_time
+            infos.append(info)
+        return infos
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def unbatch(info, i: int):
+    """Entry i of a gymnasium vector-env info dict (masked keys "_k" say which entries hold k)."""
+    if isinstance(info, dict):
+        return {k: unbatch(v, i) for k, v in info.items()
+                if not k.startswith("_") and ("_" + k not in info or bool(info["_" + k][i]))}
+    if isinstance(info, np.ndarray):
+        v = info[i]
+        return v.item() if isinstance(v, np.generic) else v
+    return info[i] if isinstance(info, (list, tuple)) else info
+
+
+class VecJudge:
+    """`num_envs` envs in processes (mg_env.make_vec): each call judges up to num_envs grasps at once."""
+
+    def __init__(self, hand: str, objects: list[str], protocol: str | None, num_envs: int):
+        import mg_env
+
+        kw = {"protocol": protocol} if protocol else {}
+        self.n = num_envs
+        self.venv = mg_env.make_vec(mg_env.env_id(hand), num_envs=num_envs, objects=objects, **kw)
+        self.protocol = protocol or "env default"
+        self._obs: dict[str, dict] = {}
+
+    def observe(self, sample: Sample, seed: int) -> dict:
+        if sample.object_id not in self._obs:
+            obs, _ = self.venv.reset(seed=seed, options={"object": sample.object_id})
+            self._obs = {sample.object_id: {k: v[0] for k, v in obs.items()}}
+        # the env's observation of this object; only the instruction differs from sample to sample
+        return {**{k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self._obs[sample.object_id].items()},
+                "instruction": sample.instruction}
+
+    def judge(self, object_id: str, grasps: list[Grasp]) -> list[dict]:
+        out = []
+        for k in range(0, len(grasps), self.n):
+            chunk = grasps[k:k + self.n]
+            batch = np.stack([g.to_vector() for g in chunk] + [chunk[-1].to_vector()] * (self.n - len(chunk)))
+            self.venv.reset(options={"object": object_id})  # the autoreset may have drawn another object
+            info = self.venv.step(batch)[4]["final_info"]
+            out += [{**unbatch(info, i), "sim_wall_s": None} for i in range(len(chunk))]
+        return out
+
+    def close(self) -> None:
+        self.venv.close()
+
+
+# --- the loop ----------------------------------------------------------------------------------------
+def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0, protocol: str | None = None,
+             name: str | None = None, config: dict | None = None, progress: bool = True,
+             num_envs: int = 1) -> dict:
+    """Judge `agent` on `samples` through env.step (one env per hand, or `num_envs` of them through
+    mg_env.make_vec), append records to out/records.jsonl, write the summary files, return the summary.
+    protocol None = the env's default (the honest test)."""
+    from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     name = name or agent.name
     for hand in sorted({s.hand for s in samples}):
         agent.check_hand(hand)
-    check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol, **(config or {})})
+    check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol or "env default", **(config or {})})
     path = out / "records.jsonl"
     done = {r["id"] for r in read_records(path)}
     todo = [s for s in samples if s.id not in done]
-    envs: dict[str, MultiGraspEnv] = {}
+    groups: dict[tuple[str, str], list[Sample]] = {}
+    for s in todo:
+        groups.setdefault((s.hand, s.object_id), []).append(s)
+    judges: dict = {}
+    protocols = set()
+    bar = tqdm(total=len(todo), desc=f"evaluate {name}", disable=not progress, unit="grasp")
     try:
-        for s in tqdm(todo, desc=f"evaluate {name}", disable=not progress, unit="grasp"):
-            if s.hand not in envs:
-                objects = sorted({t.object_id for t in samples if t.hand == s.hand})
-                envs[s.hand] = MultiGraspEnv(hand=s.hand, objects=objects, protocol=protocol)
-            env = envs[s.hand]
-            k = sample_seed(seed, s.id)
-            obs, _ = env.reset(seed=k, options={"object": s.object_id, "instruction": s.instruction})
-            if agent.needs_ground_truth:
-                obs["ground_truth"] = s.gt_vector
-            agent.seed(k)
-            t0, w0 = time.process_time(), time.perf_counter()
-            grasp = agent.act(obs)
-            t_cpu, t_wall = time.process_time() - t0, time.perf_counter() - w0
-            if not isinstance(grasp, Grasp) or grasp.hand != s.hand:
-                raise TypeError(f"agent {name!r} must return a Grasp for hand {s.hand!r}, got {grasp!r}")
-            grasp, _ = grasp.validated()  # what the env judges (joints clipped); bad input raises here, clearly
-            _, _, _, _, info = env.step(grasp)
-            rec = score(s, grasp, info)
-            rec.update(time_s=t_cpu, wall_s=t_wall, sim_wall_s=env.last_wall_time, seed=k)
-            append_record(path, rec)
+        for (hand, object_id), group in groups.items():
+            if hand not in judges:
+                objects = sorted({t.object_id for t in samples if t.hand == hand})
+                judges[hand] = (EnvJudge(hand, objects, protocol) if num_envs <= 1
+                                else VecJudge(hand, objects, protocol, num_envs))
+                protocols.add(judges[hand].protocol)
+            judge = judges[hand]
+            for k in range(0, len(group), max(1, num_envs)):
+                chunk = group[k:k + max(1, num_envs)]
+                acted = [act_on(agent, judge, s, seed, name) for s in chunk]
+                infos = judge.judge(object_id, [g for g, _ in acted])
+                for s, (g, times), info in zip(chunk, acted, infos):
+                    rec = score(s, g, info)
+                    rec.update(times, sim_wall_s=info["sim_wall_s"])
+                    append_record(path, rec)
+                bar.update(len(chunk))
     finally:
-        for env in envs.values():
-            env.close()
+        bar.close()
+        for j in judges.values():
+            j.close()
     ids = {s.id for s in samples}
     records = [r for r in read_records(path) if r["id"] in ids]
-    meta = {"seed": seed, "protocol": protocol, **(config or {}),
+    meta = {"seed": seed, "protocol": protocol or "env default", **(config or {}),
+            "env_protocols": sorted(protocols),
             "agent_stats": agent.stats(),  # of this invocation only (a resumed run counts its own part)
-            "n_invalid_clipped": sum(bool(r["clipped_joints"]) for r in records)}
+            "n_clipped": sum(bool(r["clipped_joints"]) for r in records)}
     summary = summarise(records, name, meta=meta)
     write_outputs(summary, out)
     return summary
+
+
+def act_on(agent: Agent, judge, s: Sample, seed: int, name: str) -> tuple[Grasp, dict]:
+    """The agent's grasp for sample `s` (seeded by the sample) and its CPU / wall time."""
+    k = sample_seed(seed, s.id)
+    obs = judge.observe(s, k)
+    if agent.needs_ground_truth:
+        obs["ground_truth"] = s.gt_vector
+    agent.seed(k)
+    t0, w0 = time.process_time(), time.perf_counter()
+    grasp = agent.act(obs)
+    t_cpu, t_wall = time.process_time() - t0, time.perf_counter() - w0
+    if not isinstance(grasp, Grasp) or grasp.hand != s.hand:
+        raise TypeError(f"agent {name!r} must return a Grasp for hand {s.hand!r}, got {grasp!r}")
+    grasp, _ = grasp.validated()  # what the env judges (joints clipped); bad values raise here, clearly
+    return grasp, {"time_s": t_cpu, "wall_s": t_wall, "seed": k}
 
 
 def main(argv=None) -> int:
@@ -197,7 +287,8 @@ def main(argv=None) -> int:
     samples = subset(samples, a.limit, a.seed)
     config = {"dataset": str(Path(a.dataset).resolve()), "split": a.split, "hands": a.hands, "limit": a.limit,
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
-    summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress)
+    summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
+                       num_envs=a.num_envs)
     print((Path(a.out) / "table.md").read_text())
     print(f"{summary['n']} samples; files in {a.out}")
     return 0

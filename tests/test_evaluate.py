@@ -152,3 +152,14 @@ def test_baselines_run_end_to_end(name, samples, tmp_path):
     assert summary["n"] == len(samples)
     for block in summary["hands"].values():
         assert np.isfinite(block["cd_cm"]["mean"]) and 0.0 <= block["success"]["mean"] <= 1.0
+
+
+@pytest.mark.slow
+def test_vector_envs_give_the_same_records(samples, tmp_path):
+    """Rollouts through mg_env.make_vec (2 envs in processes) score exactly like one env."""
+    one = evaluate(make_agent("oracle"), samples, tmp_path / "one", seed=0, progress=False)
+    two = evaluate(make_agent("oracle"), samples, tmp_path / "two", seed=0, progress=False, num_envs=2)
+    fields = ("success", "failure", "cd_cm", "pen_cm", "q1", "fingers", "grasp")
+    ra, rb = (sorted(read_records(p / "records.jsonl"), key=lambda r: r["id"]) for p in (tmp_path / "one", tmp_path / "two"))
+    assert [[r[f] for f in fields] for r in ra] == [[r[f] for f in fields] for r in rb]
+    assert one["average"]["success"] == two["average"]["success"]
