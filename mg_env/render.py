@@ -122,14 +122,23 @@ def link_colour(spec: HandSpec, link: str) -> np.ndarray:
     return (1 - FINGER_TINT) * rgb(HAND_RGB) + FINGER_TINT * rgb(FINGER_RGB[finger])
 
 
-def add_hand(scene: Scene, spec: HandSpec, link_poses: dict[str, np.ndarray]) -> int:
-    """The hand's collision geoms at `link_poses`, fingers tinted; returns the number of geoms drawn."""
-    n = 0
+def hand_link_meshes(spec: HandSpec, link_poses: dict[str, np.ndarray]) -> list[tuple[str, trimesh.Trimesh]]:
+    """(link name, posed mesh) for every collision geom of the hand, at `link_poses`."""
+    out = []
     for name, link in spec.tree.links.items():
         for g in link.geoms:
-            scene.add(_visual_mesh(g), link_colour(spec, name), link_poses[name])
-            n += 1
-    return n
+            m = _visual_mesh(g).copy()
+            m.apply_transform(link_poses[name])
+            out.append((name, m))
+    return out
+
+
+def add_hand(scene: Scene, spec: HandSpec, link_poses: dict[str, np.ndarray]) -> int:
+    """The hand's collision geoms at `link_poses`, fingers tinted; returns the number of geoms drawn."""
+    meshes = hand_link_meshes(spec, link_poses)
+    for name, m in meshes:
+        scene.add(m, link_colour(spec, name))
+    return len(meshes)
 
 
 def add_object(scene: Scene, asset, pose: np.ndarray | None = None) -> None:

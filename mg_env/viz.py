@@ -122,14 +122,16 @@ def save_grasp_png_matplotlib(spec: HandSpec, grasp: Grasp | None, points: np.nd
 
 
 def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, asset=None,
-                     size: tuple[int, int] = (480, 480)) -> np.ndarray:
+                     size: tuple[int, int] = (480, 480), labels: bool = True) -> np.ndarray:
     """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns): one shaded
-    front view, or the matplotlib picture when no renderer is available."""
+    front view (with title and legend unless `labels=False`), or the matplotlib picture when no
+    renderer is available."""
     R = _shaded()
     if R is not None:
         scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
         _, elev, azim = R.views_for(spec, grasp.to_matrix() if grasp is not None else None)[0]
-        return R.annotate(R.render_view(scene, elev, azim, size), spec.title, scene.legend)
+        img = R.render_view(scene, elev, azim, size)
+        return R.annotate(img, spec.title, scene.legend) if labels else img
     fig = plot_grasp(spec, grasp, points, title=spec.title)
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()

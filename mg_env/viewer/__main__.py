@@ -1,0 +1,25 @@
+"""python -m mg_env.viewer DATASET_OR_RESULTS [MORE ...] --out site/ [--per-group 4] [--limit 200]"""
+from __future__ import annotations
+
+import argparse
+
+from . import build_site
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mg_env.viewer",
+                                description="Write a static, offline HTML grasp viewer (open OUT/index.html).")
+    p.add_argument("sources", nargs="+", help="dataset folders, results folders (records.jsonl) or .jsonl files")
+    p.add_argument("--out", required=True, help="output folder (created; files in it are overwritten)")
+    p.add_argument("--per-group", type=int, default=4, help="grasps shown per (source, object, hand)")
+    p.add_argument("--limit", type=int, default=200, help="grasps shown in all")
+    p.add_argument("--seed", type=int, default=0, help="which grasps are picked when there are more")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    index = build_site(a.sources, a.out, a.per_group, a.limit, a.seed, progress=not a.no_progress)
+    print(f"wrote {index}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,147 @@
+"""What the viewer shows: one `Entry` per grasp, read from a dataset folder or evaluation records.
+
+Sources
+- a dataset folder (`dataset_tools.build` output, read with `load_dataset`): every kept grasp, with
+  the conversations that use it; `success` is True (the build keeps env successes only);
+- evaluation records (`agents.evaluate` writes `<out>/records.jsonl`): a results folder or the
+  .jsonl file itself. Each line is one judged grasp. Required keys: "hand", "object" (or
+  "object_id"), "grasp" (the grasp vector), "success". Optional: "id", "category", "instruction",
+  "level", "failure", "conversation" (a list of {"from", "value"} turns), and any numbers
+  (e.g. "cd_cm", "pen_cm", "q1"), shown as metrics.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..hands import get_hand
+
+# Numbers of a record shown in the metrics table, in this order, when present.
+METRIC_KEYS = ("cd_cm", "pen_cm", "penetration_cm", "q1", "lift_height", "drift", "max_penetration", "energy",
+               "on_part", "finger_jaccard", "time_s")
+
+
+@dataclass
+class Entry:
+    id: str
+    source: str  # dataset folder name or agent / run name
+    hand: str
+    object_id: str
+    grasp: list[float]
+    success: bool | None
+    category: str = ""
+    instruction: str = ""
+    level: str = ""
+    failure: str = ""
+    contact_text: str = ""
+    conversations: list[list[dict]] = field(default_factory=list)
+    metrics: dict = field(default_factory=dict)
+
+
+def _strip_point(text: str) -> str:
+    return text.replace("<point>", "").strip()
+
+
+def _request_for(turns: list[dict], hand: str) -> str:
+    """The human turn answered by the first grasp for `hand` in a conversation ("" if none)."""
+    for k, t in enumerate(turns):
+        if t["from"] != "human" and f"<hand:{hand}>" in t["value"] and k > 0:
+            return _strip_point(turns[k - 1]["value"])
+    return ""
+
+
+def from_dataset(root: Path) -> list[Entry]:
+    """One entry per kept grasp of a dataset folder, with the conversations that reference it."""
+    from dataset_tools.synth.dataset import load_dataset
+
+    ds = load_dataset(root)
+    convs: dict[str, list] = {}
+    for c in ds.conversations:
+        for gid in c.grasp_ids:
+            convs.setdefault(gid, []).append(c)
+    out = []
+    for g in ds.grasps:
+        cs = sorted(convs.get(g.grasp_id, []), key=lambda c: c.type != "single")  # single-hand ones first
+        asked = [(c, _request_for(c.conversations, g.hand)) for c in cs]
+        first, request = next(((c, r) for c, r in asked if r), (cs[0], "") if cs else (None, ""))
+        metrics = {k: getattr(g, k) for k in ("q1", "penetration_cm", "lift_height", "drift", "max_penetration",
+                                               "energy")}
+        out.append(Entry(
+            id=g.grasp_id, source=Path(root).name, hand=g.hand, object_id=g.object_id,
+            grasp=[float(x) for x in g.vector], success=True, category=g.category,
+            instruction=request, level=first.level if first else "",
+            contact_text=g.contact_text_detailed, conversations=[c.conversations for c in cs[:4]],
+            metrics={"split": g.split, "generator": g.source, **metrics}))
+    return out
+
+
+def _records_path(path: Path) -> Path:
+    if path.is_dir():
+        p = path / "records.jsonl"
+        if not p.exists():
+            raise FileNotFoundError(f"{path} has neither grasps.parquet (a dataset) nor records.jsonl (results)")
+        return p
+    return path
+
+
+def from_records(path: Path) -> list[Entry]:
+    """Entries of evaluation records (records.jsonl, or a folder holding it and run.json)."""
+    p = _records_path(Path(path))
+    name = p.parent.name
+    run = p.parent / "run.json"
+    if run.exists():
+        name = json.loads(run.read_text()).get("agent", name)
+    out = []
+    for n, line in enumerate(p.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        r = json.loads(line)
+        missing = [k for k in ("hand", "grasp", "success") if k not in r]
+        if "object" not in r and "object_id" not in r:
+            missing.append("object")
+        if missing:
+            raise ValueError(f"{p}:{n}: record has no {', '.join(repr(m) for m in missing)} (needs hand, "
+                             "object, grasp, success)")
+        spec = get_hand(r["hand"])
+        if len(r["grasp"]) != spec.grasp_dim:
+            raise ValueError(f"{p}:{n}: 'grasp' has {len(r['grasp'])} values; hand {spec.name!r} needs {spec.grasp_dim}")
+        metrics = {k: r[k] for k in METRIC_KEYS if k in r and r[k] is not None}
+        conv = r.get("conversation") or ([{"from": "human", "value": r["instruction"]}] if r.get("instruction") else [])
+        out.append(Entry(
+            id=str(r.get("id", f"{name}-{n}")), source=name, hand=spec.name,
+            object_id=r.get("object", r.get("object_id")), grasp=[float(x) for x in r["grasp"]],
+            success=bool(r["success"]), category=r.get("category", ""), instruction=r.get("instruction", ""),
+            level=r.get("level") or "", failure=r.get("failure", ""), conversations=[conv] if conv else [],
+            metrics=metrics))
+    return out
+
+
+def load_entries(source: str | Path) -> list[Entry]:
+    """Entries of a dataset folder, a results folder or a records .jsonl file."""
+    source = Path(source)
+    if not source.exists():
+        raise FileNotFoundError(f"{source} does not exist (give a dataset folder, a results folder or records.jsonl)")
+    if source.is_dir() and (source / "grasps.parquet").exists():
+        return from_dataset(source)
+    return from_records(source)
+
+
+def pick(entries: list[Entry], per_group: int, limit: int, seed: int = 0) -> list[Entry]:
+    """At most `per_group` entries per (source, object, hand), failures and successes mixed, then at
+    most `limit` in all, spread over the groups (seeded, so a rebuild shows the same grasps)."""
+    groups: dict[tuple, list[Entry]] = {}
+    for e in entries:
+        groups.setdefault((e.source, e.object_id, e.hand), []).append(e)
+    rng = np.random.default_rng(seed)
+    chosen = []
+    for key in sorted(groups):
+        g = groups[key]
+        order = rng.permutation(len(g))
+        chosen.append([g[i] for i in order[:per_group]])
+    out: list[Entry] = []
+    for k in range(per_group):  # round-robin over groups, so a small limit still covers many objects
+        out += [g[k] for g in chosen if k < len(g)]
+    return out[:limit]
