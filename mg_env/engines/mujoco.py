@@ -42,9 +42,11 @@ GROUND_BITS = (3, 3)  # the ground catches the object (and would stop the hand)
 class MujocoConfig:
     """MuJoCo's own parameters; everything shared with PhysX (friction, gains, times) is in `PhysicsConfig`."""
 
-    sim_hz: float = 480.0  # engine steps per second (2.08 ms). Measured on 35 Shadow grasps (issue 15):
-    #                        4 ms lifted 54 %, 2 ms 69 %, 1 ms 80 %: light fingertips arriving first knock
-    #                        the object away at coarse steps. Must be a multiple of PhysicsConfig.control_hz.
+    sim_hz: float = 240.0  # engine steps per second, PhysX's rate. With the implicit drives below, 240, 480
+    #                        and 960 Hz gave the same verdict on every one of 120 perturbed reference grasps
+    #                        (bench/results/mujoco_agreement.json); without them (implicitfast) the verdicts
+    #                        depended on the step (issue 15: 54 % at 4 ms ... 83 % at 0.5 ms), the fingers
+    #                        knocking the object away. Must be a multiple of PhysicsConfig.control_hz.
     integrator: str = "euler"  # semi-implicit Euler; the drives are made implicit by `drive_armature`, not
     #                            by implicitfast: MuJoCo's constraint solver predicts motion with the plain
     #                            mass matrix, so with implicitfast's implicit damping (kv = 10 on 10 g finger
