@@ -210,7 +210,7 @@ class MultiGraspEnv(gym.Env):
         from ..viz import render_grasp_rgb
 
         grasp = self._last
-        return render_grasp_rgb(self.spec_hand, grasp, self._obs["points"] if self._obs else None)
+        return render_grasp_rgb(self.spec_hand, grasp, self._obs["points"] if self._obs else None, asset=self.asset)
 
     # --- the trial -------------------------------------------------------------------------
     def run_trial(self, grasp: Grasp) -> dict:
