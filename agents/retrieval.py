@@ -13,7 +13,9 @@ orientation and joints; its hand centre (agents.common.hand_centre) is moved fro
 object's frame to the query's: c_q + (s_q / s_t) (h_t - c_t). Optionally (backoff, default on)
 the hand is then backed off along its approach axis in 5 mm steps, up to BACKOFF_MAX, until no
 observed object point lies deeper than BACKOFF_TOL inside the hand (a point-cloud check: the agent
-sees only obs, not the mesh).
+sees only obs, not the mesh). With candidates = k > 1 the k nearest distinct training grasps are
+all transferred and the one that fits the observed cloud best (`fit_cost`: finger gaps plus
+excess penetration) is returned.
 """
 from __future__ import annotations
 
@@ -21,10 +23,12 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
+from mg_env.hands.surface import hand_points
 from mg_env.metrics import points_in_hand_depth_cm
 
 from .base import Agent, hand_of, register_agent
@@ -33,23 +37,44 @@ from .common import hand_centre, object_frame, shape_descriptor, text_embedder
 BACKOFF_STEP = 0.005  # m: finer than the fingers' ~2 cm thickness, coarse enough for a few checks
 BACKOFF_MAX = 0.03  # m: beyond 3 cm the fingers no longer reach the surface the example touched
 BACKOFF_TOL = 0.2  # cm: the env forgives small initial penetration; 2 mm leaves margin below its limit
+# Fit of a transferred candidate (candidates > 1): mean finger gap (cm) + PEN_WEIGHT x penetration
+# beyond BACKOFF_TOL (cm). 10: the env fails a grasp for initial penetration, while closing the
+# fingers can make up a gap; 1 mm too deep weighs like 1 cm of gap.
+PEN_WEIGHT = 10.0
+
+
+def fit_cost(grasp: Grasp, points: np.ndarray, tree) -> float:
+    """How well a grasp sits on an observed cloud: mean over fingers of the finger's smallest
+    distance to the cloud (cm) + PEN_WEIGHT * penetration beyond BACKOFF_TOL (cm). Lower is better."""
+    spec = grasp.spec
+    poses = spec.link_poses(grasp.to_matrix(), grasp.joints)
+    hp = hand_points(spec)
+    pts = hp.posed(poses)
+    gap = tree.query(pts)[0] * 100.0
+    names = np.asarray(hp.link_names)[hp.link_index]
+    gaps = [gap[np.isin(names, links)].min() for links in spec.fingers.values() if np.isin(names, links).any()]
+    depth = points_in_hand_depth_cm(spec, poses, points)
+    return float(np.mean(gaps) + PEN_WEIGHT * max(0.0, depth - BACKOFF_TOL))
 
 
 @register_agent("retrieval")
 class RetrievalAgent(Agent):
     """Options: dataset (folder; its train split is the index), split ("train"), shape_weight (1.0),
     text_weight (1.0): equal say to object and instruction, both terms normalised to O(1);
-    backoff (true): back off penetrating transfers along the approach axis; hands / objects
+    backoff (true): back off penetrating transfers along the approach axis; candidates (1): transfer
+    the k nearest distinct grasps and keep the one that fits the observed cloud best; hands / objects
     (default all): restrict the index (e.g. leave an object out in tests)."""
 
     def __init__(self, dataset: str | None = None, split: str = "train", shape_weight: float = 1.0,
-                 text_weight: float = 1.0, backoff: bool = True, hands: list[str] | None = None,
+                 text_weight: float = 1.0, backoff: bool = True, candidates: int = 1, hands: list[str] | None = None,
                  objects: list[str] | None = None, seed: int = 0, _index: dict | None = None):
         if shape_weight < 0 or text_weight < 0 or shape_weight + text_weight == 0:
             raise ValueError("retrieval: shape_weight and text_weight must be >= 0 and not both 0")
+        if int(candidates) < 1:
+            raise ValueError(f"retrieval: candidates must be >= 1, got {candidates}")
         self.config = {"dataset": None if dataset is None else str(dataset), "split": split,
                        "shape_weight": float(shape_weight), "text_weight": float(text_weight), "backoff": bool(backoff),
-                       "hands": hands, "objects": objects}
+                       "candidates": int(candidates), "hands": hands, "objects": objects}
         if _index is None:
             if dataset is None:
                 raise ValueError("retrieval agent needs dataset=DIR (its train split is the index) or a checkpoint")
@@ -59,8 +84,9 @@ class RetrievalAgent(Agent):
         self._embed = None
         self.seed(seed)
 
-    # --- the neighbour ---------------------------------------------------------------------------
-    def nearest(self, obs: dict) -> int:
+    # --- the neighbours ---------------------------------------------------------------------------
+    def neighbours(self, obs: dict, k: int = 1) -> list[int]:
+        """Index rows of the k nearest distinct training grasps of the obs' hand, nearest first."""
         hand = self.check_hand(hand_of(obs))
         ix = self.index
         mine = np.flatnonzero(ix["hand"] == hand)
@@ -72,10 +98,20 @@ class RetrievalAgent(Agent):
         else:
             d_text = np.zeros(len(mine))
         d = self.config["shape_weight"] * d_shape + self.config["text_weight"] * d_text
-        return int(mine[np.argmin(d)])  # argmin: the first of equals, in index (sample id) order
+        out, seen = [], set()
+        for j in mine[np.argsort(d, kind="stable")]:  # stable: equals keep index (sample id) order
+            if ix["grasp_id"][j] not in seen:
+                seen.add(ix["grasp_id"][j])
+                out.append(int(j))
+                if len(out) == k:
+                    break
+        return out
 
-    def act(self, obs: dict) -> Grasp:
-        i = self.nearest(obs)
+    def nearest(self, obs: dict) -> int:
+        return self.neighbours(obs, 1)[0]
+
+    def transfer(self, i: int, obs: dict) -> Grasp:
+        """Index row i's grasp carried to the observed object (module docstring), backed off if asked."""
         ix = self.index
         spec = get_hand(str(ix["hand"][i]))
         v = ix["grasp"][i, :spec.grasp_dim].astype(np.float64)
@@ -86,6 +122,15 @@ class RetrievalAgent(Agent):
         h_q = c_q + (s_q / s_t) * (v[:3] + R @ h_local - c_t)
         grasp = Grasp(spec.name, h_q - R @ h_local, v[3:6], v[6:])
         return self._backoff(grasp, np.asarray(obs["points"])) if self.config["backoff"] else grasp
+
+    def act(self, obs: dict) -> Grasp:
+        rows = self.neighbours(obs, self.config["candidates"])
+        grasps = [self.transfer(i, obs) for i in rows]
+        if len(grasps) == 1:
+            return grasps[0]
+        tree = cKDTree(np.asarray(obs["points"], np.float64))
+        fits = [fit_cost(g, np.asarray(obs["points"]), tree) for g in grasps]
+        return grasps[int(np.argmin(fits))]  # argmin: the nearer neighbour among equal fits
 
     def _backoff(self, grasp: Grasp, points: np.ndarray) -> Grasp:
         spec = grasp.spec
@@ -139,7 +184,8 @@ def build_index(dataset: str | Path, split: str = "train", hands: list[str] | No
     for k, s in enumerate(samples):
         grasp[k, :len(s.gt)] = s.gt
     return {
-        "id": np.array([s.id for s in samples]), "hand": np.array([s.hand for s in samples]),
+        "id": np.array([s.id for s in samples]), "grasp_id": np.array([s.grasp_id for s in samples]),
+        "hand": np.array([s.hand for s in samples]),
         "object": np.array([s.object_id for s in samples]), "grasp": grasp,
         "text": text_embedder().embed([s.instruction for s in samples]),
         "descriptor": np.stack([desc[s.object_id] for s in samples]),
