@@ -201,3 +201,22 @@ def test_synthesis_candidates_are_cached_and_timed():
     agent.act(obs)
     s = agent.stats()
     assert s["batches"] == 1 and s["candidates"] == 4 and s["cpu_s_per_candidate"] > 0
+
+
+def test_retrieval_candidates_keep_the_best_fitting_transfer():
+    from scipy.spatial import cKDTree
+
+    from agents.retrieval import fit_cost
+
+    agent = make_agent("retrieval", dataset=str(FIXTURE), split="all", objects=["cube_6cm"], candidates=3)
+    obs = fixture_obs("allegro", "mug_000")
+    rows = agent.neighbours(obs, 3)
+    assert len(rows) == len({agent.index["grasp_id"][i] for i in rows}) == 2  # the cube has 2 Allegro grasps
+    tree = cKDTree(obs["points"])
+    fits = [fit_cost(agent.transfer(i, obs), obs["points"], tree) for i in rows]
+    np.testing.assert_allclose(agent.act(obs).to_vector(), agent.transfer(rows[int(np.argmin(fits))], obs).to_vector())
+    # a hand pushed 2 cm into the object fits worse than the same hand just touching it
+    g = agent.transfer(rows[0], obs)
+    a = g.to_matrix()[:3, :3] @ np.asarray(get_hand("allegro").approach)
+    deep = Grasp("allegro", g.position + 0.02 * a, g.rotation, g.joints)
+    assert fit_cost(deep, obs["points"], tree) > fit_cost(g, obs["points"], tree)
