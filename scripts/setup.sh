@@ -13,6 +13,20 @@ if ! ldconfig -p | grep -q "libusb-1.0.so.0" || ! ldconfig -p | grep -q "libgomp
   fi
 fi
 
+# Shaded pictures (mg_env.render: moderngl on Mesa's EGL + llvmpipe, no GPU or display needed) and
+# the viewer's browser test (Debian's Chromium, tests/test_viewer.py); nothing when already there.
+pics=()
+ldconfig -p | grep "libEGL_mesa.so.0" >/dev/null || pics+=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+command -v chromium >/dev/null || pics+=(chromium chromium-driver)
+if [ ${#pics[@]} -gt 0 ]; then
+  if [ "$(id -u)" = "0" ]; then
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+      "${pics[@]}" >/dev/null 2>&1) || echo "setup: could not install ${pics[*]}: pictures fall back to matplotlib, browser tests skip" >&2
+  else
+    echo "setup: please install ${pics[*]} (apt-get) for shaded pictures and the browser test" >&2
+  fi
+fi
+
 # torch first and pinned, so that no dependency resolution pulls a multi-GB CUDA build where the
 # CPU wheel of 2.13.0 is available (it lies on disk on the project's machines).
 if ! $PY -c "import torch" 2>/dev/null; then
