@@ -2,8 +2,10 @@
 
     python examples/demo.py [--out outputs/demo]
 
-Prints a table (hand, object, grasp, success, lift height, contacts) and saves one PNG per hand
-showing the hand at its reference grasp with the object point cloud.
+Prints a table (hand, object, grasp, success, lift height, contacts), saves one PNG per hand
+(three shaded views of the hand at its reference grasp on the object mesh, contacts marked by
+finger) and two GIFs of recorded trials: the Allegro reference grasp held, and the same wrist
+pose with the hand open, where the load pulls the object away.
 """
 from __future__ import annotations
 
@@ -13,7 +15,8 @@ from pathlib import Path
 import gymnasium as gym
 
 import mg_env
-from mg_env.reference_grasps import SPOILERS, good_grasps, panda_top_down
+from mg_env.animation import save_trial_gif
+from mg_env.reference_grasps import SPOILERS, good_grasps, open_hand, panda_top_down
 from mg_env.viz import save_grasp_png
 
 
@@ -52,8 +55,18 @@ def main() -> None:
         env = envs[(hand, obj)]
         obs, _ = env.reset(seed=0)
         path = save_grasp_png(mg_env.get_hand(hand), g, obs["points"], args.out / f"{hand}.png",
-                              title=f"{mg_env.get_hand(hand).title} on {obj}")
+                              title=f"{mg_env.get_hand(hand).title} on {obj}", asset=env.unwrapped.asset)
         print(f"saved {path}")
+
+    obj, g = good_grasps()["allegro"]
+    env = gym.make(mg_env.env_id("allegro", obj), record=True)
+    for label, grasp in (("held", g), ("open_hand", open_hand(g))):
+        env.reset(seed=0)
+        _, reward, _, _, info = env.step(grasp)
+        u = env.unwrapped
+        path = save_trial_gif(u.spec_hand, u.asset, u.last_trajectory, args.out / f"allegro_trial_{label}.gif",
+                              result="success" if reward else f"failed: {info['failure']}")
+        print(f"saved {path} ({len(u.last_trajectory)} recorded frames)")
 
 
 if __name__ == "__main__":
