@@ -6,22 +6,39 @@
 Work is split in (object, hand) shards (`run_shard`), each written atomically to
 DIR/shards/; a rerun skips finished shards (resume). `--max-shards N` stops after N new shards (how
 the tests simulate an interruption). When every shard is finished, the merged files are written
-(grasps.parquet, conversations.jsonl, bounds.json, stats.json, README.md). Results are
-deterministic for a seed: each shard has its own seed (hash of seed, object, hand), runs torch
-single-threaded and builds a fresh physics scene.
+(grasps.parquet, conversations.jsonl, bounds.json, stats.json, README.md) and, last, manifest.json
+(build parameters, counts, checksums: what `load_dataset` checks). Results are deterministic for a
+seed: each shard has its own seed (hash of seed, object, hand), runs torch single-threaded and
+builds a fresh physics scene.
+
+A user can trust the folder: one build at a time holds DIR/.lock (fcntl; a second writer is
+refused); DIR must be empty, new, or a dataset of this tool (its build.json); the build parameters
+are stored in build.json and every shard's .json, and a rerun with other parameters (seed, grasps
+per object, hands, objects, budgets) is refused unless --force, which rebuilds the shards that do
+not match. User errors (bad numbers, unknown hand or object, --out a file) print one line.
 """
 from __future__ import annotations
 
 import argparse
+import fcntl
 import hashlib
 import json
+import os
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from .synth.dataset import BUILD_FILE  # written first: the build parameters; marks the folder as ours
+
 DEX_HANDS = ("allegro", "shadow")
+LOCK_FILE = ".lock"
+
+
+class BuildError(ValueError):
+    """A user error (arguments, the --out folder): the CLI prints it as one line."""
 
 
 def shard_name(object_id: str, hand: str) -> str:
@@ -43,10 +60,11 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     import torch
 
     from mg_env.objects import load_asset, split_of
-    from dataset_tools.synth.annotate import annotate
+    from mg_env.grasp import Grasp
+    from .synth.annotate import annotate
     from mg_env.cache import atomic_write_json
-    from dataset_tools.synth.dataset import write_parquet
-    from dataset_tools.synth.filter import PhysicsFilter
+    from .synth.dataset import write_parquet
+    from .synth.filter import PhysicsFilter
 
     p = {**default_params(), **(params or {})}
     base = Path(out) / "shards" / shard_name(object_id, hand)
@@ -62,7 +80,7 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     n_cand = 0
     max_tests = p["max_tests_factor"] * k
     if hand in DEX_HANDS:
-        from dataset_tools.synth.optimizer import DexOptimizer, OptimConfig
+        from .synth.optimizer import DexOptimizer, OptimConfig
         from mg_env.grasp import Grasp
 
         # CUDA when present (`device=None`), else CPU; results are deterministic per device.
@@ -84,7 +102,7 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
                     kept.append((g, info, float(res["energy"]["total"][i])))
             t_filter += time.perf_counter() - t
     else:
-        from dataset_tools.synth.gripper import AntipodalSampler
+        from .synth.gripper import AntipodalSampler
 
         t = time.perf_counter()
         cands = AntipodalSampler(filt.env.physics).sample(asset, p["panda_candidates_factor"] * k, rng)
@@ -100,23 +118,12 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
         t_filter += time.perf_counter() - t
     filt.close()
     t = time.perf_counter()
-    from dataset_tools.synth.conversations import canonical
-
-    rows = []
-    for j, (g, info, energy) in enumerate(kept):
-        ann = annotate(g, asset)
-        rows.append({
-            "grasp_id": f"{object_id}:{hand}:{j:04d}", "hand": hand, "object_id": object_id,
-            "category": asset.category, "split": split_of(object_id),
-            "source": "dexopt" if hand in DEX_HANDS else "antipodal",
-            "grasp": canonical(np.concatenate([g.position, g.rotation, g.joints])).tolist(),
-            "energy": energy, "lift_height": info["lift_height"], "drift": info["drift"],
-            "max_penetration": info["max_penetration"], "penetration_cm": ann["penetration_cm"], "q1": ann["q1"],
-            "fingers_in_contact": list(info["fingers_in_contact"]), "contact_parts": ann["contact_parts"],
-            "contact_fingers": ann["contact_fingers"], "contacts": ann["contacts"],
-            "contact_text_detailed": ann["contact_text_detailed"], "contact_text_general": ann["contact_text_general"],
-        })
+    rows = [grasp_row(asset, hand, j, g, info, energy) for j, (g, info, energy) in enumerate(kept)]
     t_ann = time.perf_counter() - t
+    if p.get("cross_check"):  # a second verdict per kept grasp (synth/cross_check.py)
+        from .synth.cross_check import cross_check_rows
+
+        cross_check_rows(rows, p["cross_check"])
     stats = {"object_id": object_id, "hand": hand, "k": k, "n_candidates": n_cand, "n_tested": filt.n_tested,
              "n_success": filt.n_success, "n_kept": len(rows), "seed": shard_seed(seed, object_id, hand),
              "acceptance": (len(rows) / filt.n_tested) if filt.n_tested else 0.0,
@@ -127,6 +134,29 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     return stats
 
 
+def grasp_row(asset, hand: str, j: int, g, info: dict, energy: float | None) -> dict:
+    """One dataset row for a kept grasp `g` of `hand` on `asset`, from the env's `info` of its test.
+    The contact columns describe the hand as the simulation closed it (`info["closed_grasp"]`)."""
+    from mg_env.grasp import Grasp
+    from mg_env.objects import split_of
+    from .synth.annotate import annotate
+    from .synth.conversations import canonical
+
+    ann = annotate(g, asset, closed=Grasp.from_vector(hand, info["closed_grasp"]))
+    oid = asset.object_id
+    return {
+        "grasp_id": f"{oid}:{hand}:{j:04d}", "hand": hand, "object_id": oid,
+        "category": asset.category, "split": split_of(oid),
+        "source": "dexopt" if hand in DEX_HANDS else "antipodal",
+        "grasp": canonical(np.concatenate([g.position, g.rotation, g.joints])).tolist(),
+        "energy": energy, "lift_height": info["lift_height"], "drift": info["drift"],
+        "max_penetration": info["max_penetration"], "penetration_cm": ann["penetration_cm"], "q1": ann["q1"],
+        "fingers_in_contact": list(info["fingers_in_contact"]), "contact_parts": ann["contact_parts"],
+        "contact_fingers": ann["contact_fingers"], "contacts": ann["contacts"],
+        "contact_text_detailed": ann["contact_text_detailed"], "contact_text_general": ann["contact_text_general"],
+    }
+
+
 def reannotate(out: str | Path) -> int:
     """Recompute the annotation columns (metrics, contacts, texts) of every finished shard in place.
 
@@ -135,8 +165,8 @@ def reannotate(out: str | Path) -> int:
     """
     from mg_env.grasp import Grasp
     from mg_env.objects import load_asset
-    from dataset_tools.synth.annotate import annotate
-    from dataset_tools.synth.dataset import read_rows, write_parquet
+    from .synth.annotate import annotate
+    from .synth.dataset import read_rows, write_parquet
 
     n = 0
     for path in sorted((Path(out) / "shards").glob("*.parquet")):
@@ -162,12 +192,15 @@ def choose_objects(n: int, seed: int) -> list[str]:
     return sorted(chosen)
 
 
-def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None) -> dict:
+def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None,
+             request: dict | None = None) -> dict:
+    """Merge the finished shards into the dataset files; the manifest goes last (the finished marker)."""
     from mg_env.objects import load_asset
-    from dataset_tools.synth.conversations import make_conversations
+    from .synth.conversations import make_conversations
     from mg_env.cache import atomic_write_bytes, atomic_write_json
-    from dataset_tools.synth.dataset import grasp_bounds, read_rows, write_parquet
+    from .synth.dataset import MANIFEST, grasp_bounds, read_rows, write_manifest, write_parquet
 
+    (out / MANIFEST).unlink(missing_ok=True)  # from here until the new one, the folder is unfinished
     rows, shard_stats = [], []
     for o in objects:
         for h in hands:
@@ -189,13 +222,43 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
                        "physics_success": sum(s["n_success"] for s in ss),
                        "acceptance": kept / tested if tested else 0.0,
                        "conversations": sum(1 for c in convs if c["hands"][0] == h)}
+    from .synth.cross_check import agreement
+
     stats = {"seed": seed, "objects": objects, "hands": hands, "n_grasps": len(rows), "n_conversations": len(convs),
-             "per_hand": per_hand,
+             "per_hand": per_hand, "cross_check": agreement(rows),
              "by_type": {t: sum(1 for c in convs if c["type"] == t) for t in ("single", "mix", "cross_hand")},
-             "by_level": {l: sum(1 for c in convs if c["level"] == l) for l in ("low", "mid", "high")}}
+             "by_level": {l: sum(1 for c in convs if c["level"] == l) for l in ("low", "mid", "high")},
+             "empty_shards": [{"shard": shard_name(s["object_id"], s["hand"]), "candidates": s["n_candidates"],
+                               "tested": s["n_tested"], "why": empty_shard_reason(s)}
+                              for s in shard_stats if s["n_kept"] == 0]}
     atomic_write_json(out / "stats.json", stats)
     atomic_write_bytes(out / "README.md", dataset_card(stats).encode())
+    write_manifest(out, build=request or {"hands": hands, "objects": objects, "seed": seed},
+                   counts={"grasps": len(rows), "conversations": len(convs), "shards": len(shard_stats)})
     return stats
+
+
+def empty_shard_reason(s: dict) -> str:
+    """Why a shard kept no grasp, in words (for the log and the dataset card)."""
+    if s["n_candidates"] == 0:
+        why = f"the {'optimiser' if s['hand'] in DEX_HANDS else 'antipodal sampler'} produced no candidates"
+        try:
+            from mg_env.hands import get_hand
+            from mg_env.objects import load_asset
+
+            spec = get_hand(s["hand"])
+            hull = load_asset(s["object_id"]).mesh.convex_hull  # thinnest width: along one of its face normals
+            proj = hull.face_normals @ hull.vertices.T
+            thin = float((proj.max(1) - proj.min(1)).min())
+            if spec.n_joints == 1 and thin > float(spec.joint_limits[0, 1]):
+                why += (f": the object is {100 * thin:.1f} cm at its thinnest, the {s['hand']} opens "
+                        f"{100 * float(spec.joint_limits[0, 1]):.1f} cm")
+        except Exception:  # noqa: BLE001 - the reason is a courtesy; the counts above are the facts
+            pass
+        return why
+    if s["n_tested"] == 0:
+        return f"none of the {s['n_candidates']} candidates was selected for a physics test"
+    return f"no grasp kept from {s['n_tested']} physics tests ({s['n_success']} physics successes)"
 
 
 def dataset_card(s: dict) -> str:
@@ -214,6 +277,13 @@ def dataset_card(s: dict) -> str:
                  f"{sum(d['tested'] for d in tot)} | {sum(d['physics_success'] for d in tot)} | - |")
     lines += ["", "Acceptance = kept / physically tested candidates (kept: env success and initial penetration "
               "<= 3 mm).", "", f"Conversation types: {s['by_type']}; levels: {s['by_level']}.", ""]
+    from .synth.cross_check import card_lines
+
+    lines += card_lines(s.get("cross_check", {}))
+    if s.get("empty_shards"):
+        lines += ["## Shards without grasps", "", "| Shard | Candidates | Tested | Why |", "|---|---|---|---|"]
+        lines += [f"| {e['shard']} | {e['candidates']} | {e['tested']} | {e['why']} |" for e in s["empty_shards"]]
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -226,18 +296,137 @@ def _load_hook(spec: str | None):
     return getattr(importlib.import_module(mod), fn)
 
 
+def _unique(items, what: str) -> list[str]:
+    """Items in order without repeats (a repeat would give duplicate grasp ids); says what it dropped."""
+    out = list(dict.fromkeys(items))
+    if len(out) < len(items):
+        dup = sorted({x for x in items if list(items).count(x) > 1})
+        print(f"note: {what} {dup} given more than once; using each once", file=sys.stderr)
+    return out
+
+
+def check_request(hands: list[str], objects: list[str], k: int, seed: int) -> None:
+    from mg_env.hands import HANDS
+    from mg_env.objects import list_objects
+
+    bad = [h for h in hands if h not in HANDS]
+    if bad:
+        raise BuildError(f"unknown hand(s) {bad}; known: {', '.join(HANDS)}")
+    known = set(list_objects())
+    bad = [o for o in objects if o not in known]
+    if bad:
+        raise BuildError(f"unknown object(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}; see "
+                         "mg_env.objects.list_objects() (imported meshes: set MG_ENV_LIBRARY)")
+    if not hands or not objects:
+        raise BuildError("nothing to build: no hands or no objects")
+    if k < 1 or seed < 0:
+        raise BuildError(f"grasps per object must be >= 1 and seed >= 0 (got {k}, {seed})")
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an --out that is a file, or a non-empty folder that is not one of our datasets."""
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"--out {out} is a file, not a folder")
+    if not out.exists():
+        return
+    entries = {p.name for p in out.iterdir()} - {LOCK_FILE}
+    legacy = (out / "shards").is_dir() and any((out / "shards").glob("*__*.json"))  # built before build.json
+    if entries and BUILD_FILE not in entries and not legacy:
+        raise BuildError(f"--out {out} is not empty and not a dataset of dataset_tools.build (no {BUILD_FILE}); "
+                         "refusing to write into it: choose a new or empty folder")
+
+
+@contextmanager
+def build_lock(out: Path):
+    """Hold DIR/.lock (fcntl, released by the OS even on kill -9) for the whole build."""
+    out.mkdir(parents=True, exist_ok=True)
+    f = open(out / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip() or "another process"
+        f.close()
+        raise BuildError(f"{out} is being written by another build ({who}); wait for it to finish "
+                         "or choose another --out") from None
+    try:
+        f.truncate(0)
+        f.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        f.flush()
+        yield
+    finally:
+        f.truncate(0)
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
+def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:
+    """(differences from the stored build parameters, finished shards built with other parameters)."""
+    diffs = []
+    stored_path = out / BUILD_FILE
+    if stored_path.exists():
+        stored = json.loads(stored_path.read_text())
+        for key in ("hands", "objects", "grasps_per_object", "seed", "params"):
+            if stored.get(key) != request[key]:
+                diffs.append(f"{key}: dataset {stored.get(key)}, now {request[key]}")
+    stale = []
+    for o in request["objects"]:
+        for h in request["hands"]:
+            path = out / "shards" / (shard_name(o, h) + ".json")
+            if path.exists():
+                s = json.loads(path.read_text())
+                if (s["k"], s["seed"], s["params"]) != (request["grasps_per_object"], shard_seed(request["seed"], o, h),
+                                                         request["params"]):
+                    stale.append(path)
+    if stale and not diffs:
+        diffs.append(f"{len(stale)} finished shards were built with other parameters (e.g. {stale[0].stem})")
+    return diffs, stale
+
+
 def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=None, params=None,
-          progress=True, rewrite=None, reannotate_shards=False) -> dict | None:
+          progress=True, rewrite=None, reannotate_shards=False, force=False) -> dict | None:
+    """Build (or resume) the dataset in `out`; returns its stats, or None while shards are missing."""
     from tqdm import tqdm
 
+    from mg_env.cache import atomic_write_json
+
+    hands, objects = _unique(hands, "hands"), _unique(objects, "object ids")
+    check_request(hands, objects, k, seed)
     out = Path(out)
-    (out / "shards").mkdir(parents=True, exist_ok=True)
+    _check_out(out)
+    request = json.loads(json.dumps({"hands": hands, "objects": objects, "grasps_per_object": k, "seed": seed,
+                                     "params": {**default_params(), **(params or {})}}))
+    with build_lock(out):
+        diffs, stale = _mismatches(out, request)
+        if diffs and not force:
+            raise BuildError(f"{out} was built with other parameters ({'; '.join(diffs)}); rerun with the "
+                             "dataset's parameters, choose another --out, or pass --force to rebuild what differs")
+        for path in stale:  # --force: the .json is the finished marker; without it the shard is redone
+            path.unlink()
+        (out / "shards").mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / BUILD_FILE, request)
+        if not _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, progress, tqdm):
+            return None
+        if reannotate_shards:
+            print(f"re-annotated {reannotate(out)} grasps", file=sys.stderr)
+        return finalize(out, objects, hands, seed, rewrite=rewrite, request=request)
+
+
+def _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, progress, tqdm) -> bool:
+    """Run the missing shards (in this process, a process pool or Ray). True when all are finished."""
     jobs = [(o, h) for o in objects for h in hands]
     todo = [j for j in jobs if not (out / "shards" / (shard_name(*j) + ".json")).exists()]
     if max_shards is not None:
         todo = todo[:max_shards]
     bar = tqdm(total=len(todo), desc="shards", disable=not progress)
     args = [(o, h, k, seed, str(out), params) for o, h in todo]
+
+    def done(stats: dict) -> None:
+        bar.update(1)
+        if stats["n_kept"] == 0:
+            tqdm.write(f"shard {shard_name(stats['object_id'], stats['hand'])}: no grasp: {empty_shard_reason(stats)}",
+                       file=sys.stderr)
+
     if use_ray:
         import ray
 
@@ -246,58 +435,82 @@ def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=N
         remote = ray.remote(num_cpus=1)(run_shard)
         pending = [remote.remote(*a) for a in args]
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            ray.get(done)
-            bar.update(len(done))
+            ready, pending = ray.wait(pending, num_returns=1)
+            done(ray.get(ready[0]))
     elif workers > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             for f in as_completed([ex.submit(run_shard, *a) for a in args]):
-                f.result()
-                bar.update(1)
+                done(f.result())
     else:
         for a in args:
-            run_shard(*a)
-            bar.update(1)
+            done(run_shard(*a))
     bar.close()
     missing = [j for j in jobs if not (out / "shards" / (shard_name(*j) + ".json")).exists()]
     if missing:
         print(f"{len(missing)} of {len(jobs)} shards not finished; rerun the same command to resume", file=sys.stderr)
-        return None
-    if reannotate_shards:
-        print(f"re-annotated {reannotate(out)} grasps", file=sys.stderr)
-    return finalize(out, objects, hands, seed, rewrite=rewrite)
+        return False
+    return True
+
+
+def int_at_least(lo: int):
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {s!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+
+    parse.__name__ = f"integer >= {lo}"
+    return parse
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dataset_tools.build", description=__doc__.split("\n")[0])
     ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
-    ap.add_argument("--objects", type=int, default=2, help="number of objects (chosen by seed) unless --object-ids")
+    ap.add_argument("--objects", type=int_at_least(1), default=2,
+                    help="number of objects (chosen by seed) unless --object-ids")
     ap.add_argument("--object-ids", nargs="+", default=None)
-    ap.add_argument("--grasps-per-object", type=int, default=4)
+    ap.add_argument("--grasps-per-object", type=int_at_least(1), default=4)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int_at_least(1), default=1)
     ap.add_argument("--ray", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-shards", type=int, default=None, help="stop after this many new shards")
-    ap.add_argument("--batch", type=int, default=default_params()["batch"])
-    ap.add_argument("--steps", type=int, default=default_params()["steps"])
-    ap.add_argument("--panda-candidates-factor", type=int, default=default_params()["panda_candidates_factor"],
+    ap.add_argument("--seed", type=int_at_least(0), default=0)
+    ap.add_argument("--max-shards", type=int_at_least(0), default=None, help="stop after this many new shards")
+    ap.add_argument("--batch", type=int_at_least(1), default=default_params()["batch"])
+    ap.add_argument("--steps", type=int_at_least(1), default=default_params()["steps"])
+    ap.add_argument("--panda-candidates-factor", type=int_at_least(1), default=default_params()["panda_candidates_factor"],
                     help="antipodal candidates per wanted Panda grasp")
-    ap.add_argument("--max-tests-factor", type=int, default=default_params()["max_tests_factor"],
+    ap.add_argument("--max-tests-factor", type=int_at_least(1), default=default_params()["max_tests_factor"],
                     help="physics tests per wanted grasp, at most")
     ap.add_argument("--reannotate", action="store_true",
                     help="recompute metrics / contacts / texts of finished shards before writing the dataset")
     ap.add_argument("--llm-rewrite", default=None, help="module:function rewriting human turns (off by default)")
+    ap.add_argument("--cross-check", choices=["mujoco"], default=None,
+                    help="re-judge every kept grasp in this second engine and store its verdict (slower)")
+    ap.add_argument("--force", action="store_true",
+                    help="rebuild the shards of an existing dataset that were built with other parameters")
     a = ap.parse_args(argv)
-    objects = a.object_ids or choose_objects(a.objects, a.seed)
-    stats = build(a.hands, objects, a.grasps_per_object, a.out, seed=a.seed, workers=a.workers, use_ray=a.ray,
-                  max_shards=a.max_shards,
-                  params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
-                          "max_tests_factor": a.max_tests_factor},
-                  rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate)
+    try:
+        if a.object_ids:
+            objects = a.object_ids
+        else:
+            objects = choose_objects(a.objects, a.seed)
+            if len(objects) < a.objects:
+                raise BuildError(f"--objects {a.objects}: the library has only {len(objects)} objects")
+        stats = build(a.hands, objects, a.grasps_per_object, a.out, seed=a.seed, workers=a.workers, use_ray=a.ray,
+                      max_shards=a.max_shards,
+                      params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
+                              "max_tests_factor": a.max_tests_factor,
+                              **({"cross_check": a.cross_check} if a.cross_check else {})},
+                      rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate, force=a.force)
+    except BuildError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if stats:
         print(json.dumps(stats["per_hand"], indent=1))
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +18,13 @@ from tqdm import tqdm
 
 from mg_env.cache import atomic_write_json
 from mg_env.envs.grasp_env import MultiGraspEnv
-from dataset_tools.synth.dataset import load_dataset
+from .build import int_at_least
+from .synth.dataset import load_dataset
 
 
 def recheck(root: str | Path, per_hand: int = 20, seed: int = 0) -> dict:
+    if per_hand < 1 or seed < 0:
+        raise ValueError(f"per_hand must be >= 1 and seed >= 0, got {per_hand}, {seed}")
     ds = load_dataset(root)
     rng = np.random.default_rng(seed)
     out = {}
@@ -45,10 +49,14 @@ def recheck(root: str | Path, per_hand: int = 20, seed: int = 0) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m dataset_tools.recheck", description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path)
-    ap.add_argument("--per-hand", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--per-hand", type=int_at_least(1), default=20, help="grasps re-simulated per hand")
+    ap.add_argument("--seed", type=int_at_least(0), default=0)
     a = ap.parse_args(argv)
-    res = recheck(a.root, a.per_hand, a.seed)
+    try:
+        res = recheck(a.root, a.per_hand, a.seed)
+    except (FileNotFoundError, ValueError) as e:  # not a (finished, unchanged) dataset
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"{'hand':8s} {'sample':>6s} {'success':>8s}")
     for hand, r in res.items():
         print(f"{hand:8s} {r['n']:6d} {r['success']:8.2f}")

@@ -7,10 +7,16 @@ Layout of a dataset folder:
 - conversations.jsonl: LLaVA-style conversations, each referencing rows by `grasp_ids`.
 - bounds.json: per hand, per grasp dimension, lower / upper over the train split (for binning).
 - stats.json, README.md: counts (Table-1 style) and acceptance rates per hand.
+- build.json: the build parameters, written first (marks the folder as a dataset of this tool).
+- manifest.json: written LAST by the build: the build parameters, counts and the sha256 of every
+  file above. `load_dataset` checks it, so a build killed during the final merge (or a file
+  edited since) is refused instead of loading as a smaller dataset.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +28,11 @@ from mg_env.cache import atomic_write_bytes
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
+MANIFEST = "manifest.json"
+BUILD_FILE = "build.json"
+MANIFEST_FORMAT = "mg_env-grasp-dataset/1"
+DATASET_FILES = ("grasps.parquet", "conversations.jsonl", "bounds.json", "stats.json", "README.md")
+
 GRASP_SCHEMA = pa.schema([
     ("grasp_id", pa.string()), ("hand", pa.string()), ("object_id", pa.string()), ("category", pa.string()),
     ("split", pa.string()), ("source", pa.string()), ("grasp", pa.list_(pa.float64())),
@@ -31,6 +42,8 @@ GRASP_SCHEMA = pa.schema([
     ("contact_fingers", pa.string()),  # JSON {finger: [parts]}
     ("contacts", pa.string()),  # JSON of mg_env.metrics ContactRecord
     ("contact_text_detailed", pa.string()), ("contact_text_general", pa.string()),
+    # second judge (build --cross-check, synth/cross_check.py); null when not cross-checked
+    ("cross_check", pa.string()), ("cross_check_success", pa.bool_()), ("cross_check_failure", pa.string()),
 ])
 
 
@@ -93,6 +106,9 @@ class GraspRecord:
     contacts: dict
     contact_text_detailed: str
     contact_text_general: str | None
+    cross_check: str | None = None  # the second engine, None when the build did not cross-check
+    cross_check_success: bool | None = None
+    cross_check_failure: str | None = None
 
     @property
     def grasp(self) -> Grasp:
@@ -118,6 +134,7 @@ class GraspDataset:
     conversations: list[Conversation]
     bounds: dict
     stats: dict
+    manifest: dict = field(default_factory=dict)  # build parameters, counts, checksums ({} if built before)
     _by_id: dict = field(default_factory=dict, repr=False)
 
     def grasp(self, grasp_id: str) -> GraspRecord:
@@ -129,10 +146,60 @@ class GraspDataset:
         return [g for g in self.grasps if (hand is None or g.hand == hand) and (split is None or g.split == split)]
 
 
-def load_dataset(root: str | Path) -> GraspDataset:
+def file_digest(path: Path) -> dict:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"sha256": h.hexdigest(), "bytes": Path(path).stat().st_size}
+
+
+def write_manifest(root: Path, build: dict, counts: dict) -> dict:
+    """The finished marker: build parameters, counts, checksums of DATASET_FILES. Write it last."""
+    root = Path(root)
+    doc = {"format": MANIFEST_FORMAT, "build": build, "counts": counts,
+           "files": {name: file_digest(root / name) for name in DATASET_FILES}}
+    atomic_write_bytes(root / MANIFEST, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+    return doc
+
+
+def check_manifest(root: Path) -> dict | None:
+    """The manifest if every file matches it; None for a dataset built before manifests existed
+    (no build.json; accepted with a warning when its last-written file, README.md, is there).
+    Raises FileNotFoundError for an unfinished build and ValueError for a changed file."""
+    root = Path(root)
+    path = root / MANIFEST
+    if not path.exists():
+        legacy = not (root / BUILD_FILE).exists()  # a build of this version writes build.json first
+        if legacy and all((root / f).exists() for f in ("README.md", "stats.json", "grasps.parquet")):
+            warnings.warn(f"{root} has no {MANIFEST} (built before manifests): counts are checked against "
+                          "stats.json, checksums are not; rerun its build command to write one", stacklevel=3)
+            return None
+        raise FileNotFoundError(f"{root} has no {MANIFEST}: not a finished dataset (an interrupted build? rerun "
+                                "the same `python -m dataset_tools.build` command to finish it)")
+    doc = json.loads(path.read_text())
+    if doc.get("format") != MANIFEST_FORMAT:
+        raise ValueError(f"{path}: format {doc.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    for name, want in doc["files"].items():
+        f = root / name
+        if not f.exists():
+            raise ValueError(f"{root}: {name} is missing (listed in {MANIFEST})")
+        got = file_digest(f)
+        if got != want:
+            raise ValueError(f"{root}: {name} changed since the build ({got['bytes']} bytes, sha256 "
+                             f"{got['sha256'][:12]}; the manifest says {want['bytes']} bytes, {want['sha256'][:12]})")
+    return doc
+
+
+def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspDataset:
+    """A finished dataset, verified against its manifest (counts and checksums).
+
+    `require_agreement`: only the grasps the second judge (build `--cross-check`) accepted too, and the
+    conversations whose grasps all remain; an error for a dataset built without a cross-check."""
     root = Path(root)
     if not (root / "grasps.parquet").exists():
         raise FileNotFoundError(f"{root} has no grasps.parquet: not a finished dataset (run dataset_tools.build)")
+    manifest = check_manifest(root)
     grasps = []
     for r in read_rows(root / "grasps.parquet"):
         r["vector"] = np.asarray(r.pop("grasp"), dtype=np.float64)
@@ -144,4 +211,17 @@ def load_dataset(root: str | Path) -> GraspDataset:
             convs = [Conversation(**json.loads(line)) for line in f if line.strip()]
     bounds = json.loads((root / "bounds.json").read_text()) if (root / "bounds.json").exists() else {}
     stats = json.loads((root / "stats.json").read_text()) if (root / "stats.json").exists() else {}
-    return GraspDataset(root, grasps, convs, bounds, stats)
+    want = manifest["counts"] if manifest else {"grasps": stats.get("n_grasps"), "conversations": stats.get("n_conversations")}
+    got = {"grasps": len(grasps), "conversations": len(convs)}
+    for k, n in got.items():
+        if want.get(k) != n:
+            raise ValueError(f"{root}: {n} {k} on disk, but the {'manifest' if manifest else 'stats.json'} says "
+                             f"{want.get(k)}: an incomplete or mixed dataset")
+    if require_agreement:
+        if any(g.cross_check is None for g in grasps):
+            raise ValueError(f"{root}: require_agreement=True, but the dataset was built without a second judge "
+                             "(rebuild with `python -m dataset_tools.build ... --cross-check mujoco`)")
+        grasps = [g for g in grasps if g.cross_check_success]
+        kept = {g.grasp_id for g in grasps}
+        convs = [c for c in convs if all(i in kept for i in c.grasp_ids)]
+    return GraspDataset(root, grasps, convs, bounds, stats, manifest=manifest or {})

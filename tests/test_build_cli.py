@@ -1,0 +1,190 @@
+"""The dataset build and recheck commands as a careless user meets them (issue 9): the folder is
+locked, owned, finished only by its manifest, built with one set of parameters; bad arguments and
+user errors give one clear line."""
+import fcntl
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import pytest
+
+from dataset_tools import build as B
+from dataset_tools import recheck as R
+from dataset_tools.synth.dataset import load_dataset, read_rows
+
+FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
+TINY = ["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "1"]  # ~6 s of CPU
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """One real build (Panda on the 4 cm cube, one grasp), asked with duplicated hands and objects."""
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    args = ["--hands", "panda", "panda", "--object-ids", "cube_4cm", "cube_4cm", "--grasps-per-object", "1"]
+    assert B.main(args + ["--out", str(out)]) == 0
+    return out
+
+
+def _copy(src, tmp_path):
+    dst = tmp_path / "ds"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _one_line_error(capsys):
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("args", [["--objects", "0"], ["--objects", "-1"], ["--grasps-per-object", "0"],
+                                  ["--grasps-per-object", "-3"], ["--seed", "-1"], ["--workers", "0"]])
+def test_bad_numbers_are_argparse_errors(tmp_path, capsys, args):
+    with pytest.raises(SystemExit) as e:
+        B.main(["--hands", "panda", "--out", str(tmp_path / "x")] + args)
+    assert e.value.code == 2 and f"argument {args[0]}: must be >= " in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("per_hand", ["0", "-1"])
+def test_recheck_bad_per_hand(capsys, per_hand):
+    with pytest.raises(SystemExit) as e:
+        R.main([str(FIXTURE), "--per-hand", per_hand])
+    assert e.value.code == 2 and "argument --per-hand: must be >= 1" in capsys.readouterr().err
+
+
+def test_user_errors_print_one_line(tmp_path, capsys):
+    assert B.main(["--hands", "pandaa", "--object-ids", "cube_4cm", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown hand(s) ['pandaa']" in _one_line_error(capsys)
+    assert B.main(["--hands", "panda", "--object-ids", "cube_5cm", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown object(s) ['cube_5cm']" in _one_line_error(capsys)
+    f = tmp_path / "file.txt"
+    f.write_text("mine")
+    assert B.main(TINY + ["--out", str(f)]) == 2
+    assert "is a file" in _one_line_error(capsys) and f.read_text() == "mine"
+    assert B.main(["--hands", "panda", "--objects", "100000", "--out", str(tmp_path / "a")]) == 2
+    assert "the library has only" in _one_line_error(capsys)
+    assert R.main([str(tmp_path)]) == 2
+    assert "not a finished dataset" in _one_line_error(capsys)
+    assert not (tmp_path / "a").exists()
+
+
+def test_foreign_folder_is_not_overwritten(tmp_path, capsys):
+    mine = tmp_path / "my_project"
+    mine.mkdir()
+    (mine / "README.md").write_text("my notes")
+    (mine / "stats.json").write_text("{}")
+    assert B.main(TINY + ["--out", str(mine)]) == 2
+    assert "not a dataset of dataset_tools.build" in _one_line_error(capsys)
+    assert sorted(p.name for p in mine.iterdir()) == ["README.md", "stats.json"]
+    assert (mine / "README.md").read_text() == "my notes"
+
+
+def test_second_writer_is_refused(tmp_path, capsys):
+    out = tmp_path / "ds"
+    out.mkdir()
+    with open(out / ".lock", "a+") as held:  # what a running build holds
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 12345 since now\n")
+        held.flush()
+        assert B.main(TINY + ["--out", str(out)]) == 2
+        assert "is being written by another build (pid 12345" in _one_line_error(capsys)
+    assert not (out / "shards").exists()
+
+
+def test_duplicates_dropped_and_manifest_written_last(tiny):
+    rows = read_rows(tiny / "grasps.parquet")
+    assert len(rows) == 1 and len({r["grasp_id"] for r in rows}) == len(rows)
+    assert sorted(p.name for p in (tiny / "shards").iterdir()) == ["cube_4cm__panda.json", "cube_4cm__panda.parquet"]
+    m = json.loads((tiny / "manifest.json").read_text())
+    assert m["build"]["hands"] == ["panda"] and m["build"]["objects"] == ["cube_4cm"] and m["build"]["seed"] == 0
+    assert m["build"]["grasps_per_object"] == 1 and m["counts"] == {"grasps": 1, "conversations": m["counts"]["conversations"], "shards": 1}
+    assert set(m["files"]) == {"grasps.parquet", "conversations.jsonl", "bounds.json", "stats.json", "README.md"}
+    assert (tiny / "manifest.json").stat().st_mtime_ns >= max((tiny / f).stat().st_mtime_ns for f in m["files"])
+    ds = load_dataset(tiny)
+    assert ds.manifest["counts"]["conversations"] == len(ds.conversations) > 0
+
+
+def test_build_killed_in_final_merge_is_not_a_dataset(tiny, tmp_path, monkeypatch, capsys):
+    out = _copy(tiny, tmp_path)
+    import mg_env.cache
+
+    real = mg_env.cache.atomic_write_json
+
+    def killed(path, obj):
+        if Path(path).name == "bounds.json":
+            raise KeyboardInterrupt("kill")
+        real(path, obj)
+
+    monkeypatch.setattr(mg_env.cache, "atomic_write_json", killed)
+    (out / "conversations.jsonl").unlink()
+    with pytest.raises(KeyboardInterrupt):
+        B.main(TINY + ["--out", str(out)])
+    monkeypatch.setattr(mg_env.cache, "atomic_write_json", real)
+    capsys.readouterr()
+    assert (out / "grasps.parquet").exists() and not (out / "manifest.json").exists()
+    with pytest.raises(FileNotFoundError, match="no manifest.json: not a finished dataset"):
+        load_dataset(out)
+    assert R.main([str(out)]) == 2
+    assert "interrupted build" in _one_line_error(capsys)
+    assert B.main(TINY + ["--out", str(out)]) == 0  # the same command finishes it
+    assert len(load_dataset(out).conversations) == len(load_dataset(tiny).conversations)
+
+
+def test_changed_or_truncated_files_are_refused(tiny, tmp_path):
+    out = _copy(tiny, tmp_path)
+    lines = (out / "conversations.jsonl").read_text().splitlines(keepends=True)
+    (out / "conversations.jsonl").write_text("".join(lines[:-1]))
+    with pytest.raises(ValueError, match="conversations.jsonl changed since the build"):
+        load_dataset(out)
+    (out / "bounds.json").unlink()
+    with pytest.raises(ValueError, match="bounds.json is missing"):
+        load_dataset(out)
+
+
+def test_dataset_from_before_manifests_loads_with_a_warning_and_checked_counts(tmp_path):
+    out = _copy(FIXTURE, tmp_path)
+    (out / "manifest.json").unlink()
+    (out / "build.json").unlink()
+    with pytest.warns(UserWarning, match="built before manifests"):
+        assert len(load_dataset(out).grasps) == 10
+    lines = (out / "conversations.jsonl").read_text().splitlines(keepends=True)
+    (out / "conversations.jsonl").write_text("".join(lines[:5]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ValueError, match="5 conversations on disk, but the stats.json says 81"):
+            load_dataset(out)
+
+
+def test_other_parameters_refused_unless_force(tiny, tmp_path, capsys):
+    out = _copy(tiny, tmp_path)
+    before = (out / "grasps.parquet").read_bytes()
+    assert B.main(TINY + ["--out", str(out), "--seed", "1"]) == 2
+    assert "seed: dataset 0, now 1" in _one_line_error(capsys)
+    assert B.main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "2", "--out", str(out)]) == 2
+    assert "grasps_per_object: dataset 1, now 2" in _one_line_error(capsys)
+    assert B.main(TINY + ["--out", str(out), "--panda-candidates-factor", "3"]) == 2
+    assert "params" in _one_line_error(capsys)
+    assert (out / "grasps.parquet").read_bytes() == before
+    assert B.main(TINY + ["--out", str(out), "--seed", "1", "--force"]) == 0
+    shard = json.loads((out / "shards" / "cube_4cm__panda.json").read_text())
+    assert shard["seed"] == B.shard_seed(1, "cube_4cm", "panda")
+    assert "Seed 1;" in (out / "README.md").read_text() and load_dataset(out).manifest["build"]["seed"] == 1
+
+
+def test_shard_without_candidates_says_why(tmp_path, capsys, isolated_library):
+    import trimesh
+
+    from dataset_tools.import_mesh import import_mesh
+
+    apple = tmp_path / "apple.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.05).export(apple)  # 10 cm: wider than the gripper opens
+    oid = import_mesh(apple, category="fruit", density=800)
+    out = tmp_path / "ds"
+    assert B.main(["--hands", "panda", "--object-ids", oid, "--grasps-per-object", "1", "--out", str(out)]) == 0
+    why = "the antipodal sampler produced no candidates: the object is 10.0 cm at its thinnest, the panda opens 8.0 cm"
+    err = capsys.readouterr().err
+    assert f"shard {oid}__panda: no grasp: {why}" in err, err
+    card = (out / "README.md").read_text()
+    assert "## Shards without grasps" in card and f"| {oid}__panda | 0 | 0 | {why} |" in card
