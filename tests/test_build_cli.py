@@ -147,13 +147,14 @@ def test_dataset_from_before_manifests_loads_with_a_warning_and_checked_counts(t
     out = _copy(FIXTURE, tmp_path)
     (out / "manifest.json").unlink()
     (out / "build.json").unlink()
+    stats = json.loads((out / "stats.json").read_text())
     with pytest.warns(UserWarning, match="built before manifests"):
-        assert len(load_dataset(out).grasps) == 10
+        assert len(load_dataset(out).grasps) == stats["n_grasps"] > 0
     lines = (out / "conversations.jsonl").read_text().splitlines(keepends=True)
     (out / "conversations.jsonl").write_text("".join(lines[:5]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with pytest.raises(ValueError, match="5 conversations on disk, but the stats.json says 81"):
+        with pytest.raises(ValueError, match=f"5 conversations on disk, but the stats.json says {stats['n_conversations']}"):
             load_dataset(out)
 
 
