@@ -42,6 +42,7 @@ SIZE_RANGE = (0.005, 2.0)  # m, largest extent: outside this the units are surel
 SIZE_WARN = (0.02, 0.40)  # m: what the three hands can hold (a 2 cm pinch to a 40 cm handle); warning
 # kg/m^3: from polystyrene foam (~15) to osmium (22590): anything outside is a typo or a unit mix-up.
 DENSITY_RANGE = (10.0, 23000.0)
+MAX_GAPS = 6  # pieces whose distance to the rest is measured and named in messages
 FAN_PLANARITY = 0.1  # a hole is fan-filled when its loop deviates from a plane by < 10% of its size
 
 
@@ -247,14 +248,17 @@ def _merge_shells(m: trimesh.Trimesh, what: str, notes: list[str]) -> trimesh.Tr
 
 
 def pieces(mesh: trimesh.Trimesh, labels: np.ndarray, part_names: list[str]) -> list[dict]:
-    """Connected pieces of the assembled mesh, largest first: faces, parts, size and gap to the rest (m)."""
+    """Connected pieces of the assembled mesh, largest first: faces, parts, size and gap to the rest (m;
+    None beyond the MAX_GAPS largest)."""
     comps = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1)
     comps = sorted(comps, key=lambda c: -mesh.area_faces[c].sum())
     out = []
     for i, faces in enumerate(comps):
         sub = mesh.submesh([faces], append=True)
-        gap = 0.0
-        if len(comps) > 1:
+        gap = None  # measured for the largest MAX_GAPS pieces only (a scan can have thousands of specks)
+        if len(comps) == 1:
+            gap = 0.0
+        elif i < MAX_GAPS:
             import open3d as o3d
 
             rest = mesh.submesh([np.setdiff1d(np.arange(len(mesh.faces)), faces)], append=True)
@@ -269,9 +273,10 @@ def pieces(mesh: trimesh.Trimesh, labels: np.ndarray, part_names: list[str]) -> 
 
 
 def _pieces_text(ps: list[dict]) -> str:
-    return "; ".join(f"piece {i + 1} (part {'+'.join(p['parts'])}, {p['faces']} faces, "
+    text = "; ".join(f"piece {i + 1} (part {'+'.join(p['parts'])}, {p['faces']} faces, "
                      f"{100 * max(p['extents_m']):.1f} cm, centre z {100 * p['center_m'][2]:.1f} cm, "
-                     f"{100 * p['gap_m']:.1f} cm from the rest)" for i, p in enumerate(ps) if i > 0)
+                     f"{100 * p['gap_m']:.1f} cm from the rest)" for i, p in enumerate(ps[:MAX_GAPS]) if i > 0)
+    return text + (f"; and {len(ps) - MAX_GAPS} smaller pieces" if len(ps) > MAX_GAPS else "")
 
 
 def check_mass_args(density: float | None, mass: float | None) -> None:
