@@ -66,7 +66,10 @@ class MujocoConfig:
     #                                detects further out without force; each geom gets margin 0, gap half this
     force_margin: float = 0.0  # m, pairs closer than this already push (MuJoCo `margin`, summed over the pair)
     solref: tuple[float, float] = (0.02, 1.0)  # MuJoCo's default contact time constant (s) and damping ratio
-    solimp: tuple[float, ...] = (0.9, 0.95, 0.001, 0.5, 2.0)  # MuJoCo's default impedance
+    solimp: tuple[float, ...] = (0.9, 0.95, 0.001, 0.5, 2.0)  # MuJoCo's default impedance. Soft: the fingers'
+    #     10 N m sink 2-9 mm into the reference objects under load (PhysX < 0.3 mm). Stiffer contacts,
+    #     solref (0.01, 1) + solimp (0.95, 0.99), sink 0.4-2.5 mm but agreed no better with PhysX on the
+    #     120 perturbed grasps (Allegro 0.95 vs 0.975) and made the verdict depend on the step again
     multiccd: bool = True  # several contact points per convex pair (flat pad on a flat face), MuJoCo 4's default
     drive_armature: bool = True  # every driven joint gets armature h kv + h^2 kp (h = 1 / sim_hz): an explicit PD
     #                              force on (M + that) is exactly a backward-Euler (implicit) PD step, as PhysX
