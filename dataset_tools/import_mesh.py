@@ -322,6 +322,30 @@ def check_object_id(object_id: str) -> str:
     return oid
 
 
+def solid_parts(path: Path, parts: list[str] | None, scale: float, up: str,
+                notes: list[str]) -> tuple[dict[str, trimesh.Trimesh], str]:
+    """The selected parts of `path` in metres, +z up, each repaired to a watertight solid; and the up
+    axis used. What repair changed is appended to `notes`."""
+    raw = read_parts(path)
+    if parts:
+        want = [_slug(p) for p in parts]
+        if len(raw) == 1 and len(want) == 1:
+            raw = {want[0]: next(iter(raw.values()))}
+        missing = [p for p in want if p not in raw]
+        if missing:
+            raise ValueError(f"{path}: parts {missing} not found; the file/folder has parts {sorted(raw)}")
+        raw = {p: raw[p] for p in want}
+    rot, up_used = up_transform(up, path)
+    meshes = {}
+    for name, (m, src) in raw.items():
+        check_finite(m, f"{src} (part {name!r})")
+        m = m.copy()
+        m.apply_scale(scale)
+        m.apply_transform(rot)
+        meshes[name] = repair(m, f"{src} (part {name!r})", notes)
+    return meshes, up_used
+
+
 def import_mesh(path, category: str, parts: list[str] | None = None, units: str = "m",
                 library: str | Path | None = None, object_id: str | None = None,
                 density: float | None = None, overwrite: bool = False, *, scale: float = 1.0,
@@ -349,24 +373,8 @@ def import_mesh(path, category: str, parts: list[str] | None = None, units: str 
         raise ValueError(f"id {oid!r} is reserved for a built-in object; pass --id")
     if (root / oid / "meta.json").exists() and not overwrite:
         raise ValueError(f"{root / oid} already exists (use --overwrite or another --id)")
-    raw = read_parts(path)
-    if parts:
-        want = [_slug(p) for p in parts]
-        if len(raw) == 1 and len(want) == 1:
-            raw = {want[0]: next(iter(raw.values()))}
-        missing = [p for p in want if p not in raw]
-        if missing:
-            raise ValueError(f"{path}: parts {missing} not found; the file/folder has parts {sorted(raw)}")
-        raw = {p: raw[p] for p in want}
-    rot, up_used = up_transform(up, path)
     notes: list[str] = []
-    meshes = {}
-    for name, (m, src) in raw.items():
-        check_finite(m, f"{src} (part {name!r})")
-        m = m.copy()
-        m.apply_scale(UNITS[units] * scale)
-        m.apply_transform(rot)
-        meshes[name] = repair(m, f"{src} (part {name!r})", notes)
+    meshes, up_used = solid_parts(path, parts, UNITS[units] * scale, up, notes)
     names = list(meshes)
     mesh, labels = assemble(meshes, names, what=str(path))
     size = float(mesh.extents.max())
