@@ -143,9 +143,9 @@ def test_tiny_config_trains_and_loss_falls(trained):
     s1 = [r["loss"] for r in log if r["stage"] == "stage1"]
     s2 = [r["loss"] for r in log if r["stage"] == "stage2"]
     assert len(s1) >= 6 and len(s2) >= 20
-    assert np.mean(s1[-3:]) < 0.8 * np.mean(s1[:3])
+    assert np.mean(s1[-3:]) < 0.9 * np.mean(s1[:3])
     assert np.mean(s2[-5:]) < np.mean(s2[:5])
-    assert np.mean(s2[-5:]) < 0.6 * np.mean(s1[:3])
+    assert np.mean(s2[-5:]) < 0.7 * np.mean(s1[:3])
     assert summary["stage2"]["tokens"] > 0 and (out / "curves.png").stat().st_size > 1000
 
 

@@ -6,7 +6,8 @@
 - "tiny": a 2-layer LlamaConfig model built from a config with a byte tokenizer (tests; no download).
 - anything else: a Hugging Face causal LM folder or name, loaded with `local_files_only=True`.
 
-`n_layers` keeps only the first n decoder blocks (the CPU recipe's truncation); 0 keeps all.
+`n_layers` keeps n decoder blocks (the CPU recipe's truncation; 0 keeps all): the first n - n_last
+and the last n_last.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ def tiny_llama(seed: int = 0):
     return LlamaForCausalLM(cfg)
 
 
-def load_llm(llm: str = "smollm2", n_layers: int = 0, seed: int = 0):
+def load_llm(llm: str = "smollm2", n_layers: int = 0, seed: int = 0, n_last: int = 0):
     """(causal LM in float32 eval mode, tokenizer with .encode/.decode)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
@@ -52,8 +53,16 @@ def load_llm(llm: str = "smollm2", n_layers: int = 0, seed: int = 0):
         tok = AutoTokenizer.from_pretrained(llm, local_files_only=True)
     layers = model.model.layers
     if n_layers and n_layers < len(layers):
-        model.model.layers = layers[:n_layers]
+        # keep the first n - k blocks and the last k: the last blocks turn the residual stream into
+        # next-token logits (dropping them left text CE at ~23 nats, worse than uniform, for 8 of 30)
+        k = min(n_last, n_layers - 1)
+        kept = list(layers[: n_layers - k]) + (list(layers[len(layers) - k:]) if k else [])
+        model.model.layers = torch.nn.ModuleList(kept)
+        for i, layer in enumerate(kept):  # KV-cache slots follow the new order
+            layer.self_attn.layer_idx = i
         model.config.num_hidden_layers = n_layers
+        if getattr(model.config, "layer_types", None):
+            model.config.layer_types = model.config.layer_types[:n_layers]
     model.requires_grad_(False)
     return model.eval(), tok
 

@@ -28,6 +28,14 @@ from .llm import add_lora, load_llm
 from .pretrain import load_encoder, save_encoder
 from .tokens import GraspBinner, Vocab
 
+REPO = Path(__file__).resolve().parents[2]
+
+
+def repo_path(p: str) -> Path:
+    """A config path as given, else relative to the repository (configs name repo-relative folders)."""
+    return Path(p) if Path(p).is_absolute() or Path(p).exists() else REPO / p
+
+
 TINY_ENCODER = EncoderConfig(n_points=256, n_groups=16, group_size=16, width=32, depth=1, heads=2)
 
 
@@ -37,9 +45,9 @@ class GraspLLM(nn.Module):
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
         if encoder is None:
-            encoder = load_encoder(cfg.encoder) if cfg.encoder else PointEncoder(TINY_ENCODER).eval().requires_grad_(False)
+            encoder = load_encoder(repo_path(cfg.encoder)) if cfg.encoder else PointEncoder(TINY_ENCODER).eval().requires_grad_(False)
         self.encoder = encoder
-        self.llm, self.tok = llm if llm is not None else load_llm(cfg.llm, cfg.n_layers, cfg.seed)
+        self.llm, self.tok = llm if llm is not None else load_llm(cfg.llm, cfg.n_layers, cfg.seed, cfg.n_last)
         self.binner = GraspBinner(bounds, cfg.n_bins)
         base_vocab = self.llm.get_input_embeddings().weight.shape[0]
         self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins)
@@ -48,9 +56,12 @@ class GraspLLM(nn.Module):
         hid = cfg.adaptor_hidden or H
         self.adaptor = nn.Sequential(nn.Linear(encoder.cfg.width, hid), nn.GELU(), nn.Linear(hid, H))
         self.scale_mlp = nn.Sequential(nn.Linear(1, 64), nn.GELU(), nn.Linear(64, H))
-        std = float(self.llm.get_input_embeddings().weight.std())
+        # new rows start at the mean base embedding (+ a little noise to tell them apart): random rows of
+        # the base's std gave them huge initial logits (next-token CE ~25 nats on SmolLM2)
+        W = self.llm.get_input_embeddings().weight
         self.new_emb = nn.Embedding(len(self.vocab), H)
-        nn.init.normal_(self.new_emb.weight, std=std)
+        with torch.no_grad():
+            self.new_emb.weight.copy_(W.mean(0) + 0.2 * W.std() * torch.randn(len(self.vocab), H))
         # one-pass decoder: per (hand, dimension) query vectors read from the hidden state, scored against bin codes
         self.dim_offset, n = {}, 0
         for h in self.binner.hands:

@@ -5,9 +5,9 @@
 Only TRAIN-split objects are seen in pretraining (all categories + primitives), so the probe's
 held-out val/test objects and the grasp test split stay unseen. Augmentations: rotation about z,
 anisotropic scaling, jitter, a fresh random subsample of the 8192 surface points each time (two
-differently-seeded samplings per object). The probe: frozen features (max + mean of the tokens) ->
-softmax regression on train objects' categories, accuracy on val+test objects, next to the same probe
-on a randomly initialised encoder (what pretraining adds). Resumable (state saved every `--save-every`).
+differently-seeded samplings per object). Probes (`probe`): linear classifiers on frozen features, fit
+on train objects, scored on held-out val+test objects (category from pooled tokens over rotated views;
+object part from single tokens), next to the same probes on a randomly initialised encoder. Resumable (state saved every `--save-every`).
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from mg_env.cache import atomic_write_json
 from mg_env.objects import list_objects, load_asset
 from mg_env.objects.primitives import PRIMITIVES
 
-from .encoder import EncoderConfig, MAEDecoder, PointEncoder, chamfer_l2, group_points
+from .encoder import EncoderConfig, MAEDecoder, PointEncoder, chamfer_l2, farthest_point_sample, group_points
 
 # --- arguments (defaults = the CPU recipe's encoder) -------------------------------------------------
 MASK_RATIO = 0.6  # Point-MAE's ratio: most patches hidden, so geometry must be inferred, not copied
@@ -70,17 +70,21 @@ def mae_loss(enc: PointEncoder, dec: MAEDecoder, xyz: torch.Tensor, gen: torch.G
 
 
 @torch.no_grad()
-def features(enc: PointEncoder, clouds: list[np.ndarray]) -> torch.Tensor:
-    """Probe features of each object's canonical cloud (seed 0, first n_points): [max, mean] of tokens."""
-    enc.eval()
-    out = []
-    for c in clouds:
-        t = enc(enc.prepare(torch.tensor(c[:1], dtype=torch.float32)))
-        out.append(torch.cat([t.max(1).values, t.mean(1)], -1))
-    return torch.cat(out)
+def view_tokens(enc: PointEncoder, cloud: np.ndarray, parts: np.ndarray, rng=None) -> tuple[torch.Tensor, np.ndarray]:
+    """Tokens (G, C) of one view and the part label at each token's centre. rng=None: the canonical view
+    (seed-0 sampling, first n_points); else a rotated (about z), anisotropically scaled view."""
+    n = enc.cfg.n_points
+    p, lab = cloud[:n], parts[:n]
+    if rng is not None:
+        a = rng.uniform(0, 2 * np.pi)
+        R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        p = (p @ R.T) * rng.uniform(0.85, 1.15, 3)
+    xyz = enc.prepare(torch.tensor(p[None], dtype=torch.float32))
+    centre_idx = farthest_point_sample(xyz, enc.cfg.n_groups)[0].numpy()  # the encoder's own (deterministic) FPS
+    return enc(xyz)[0], lab[centre_idx]
 
 
-def linear_probe(f_tr, y_tr, f_te, y_te, n_classes: int, steps: int = 500, wd: float = 1e-3) -> float:
+def linear_probe(f_tr, y_tr, f_te, y_te, n_classes: int, steps: int = 300, wd: float = 1e-3) -> float:
     mu, sd = f_tr.mean(0), f_tr.std(0) + 1e-6
     f_tr, f_te = (f_tr - mu) / sd, (f_te - mu) / sd
     lin = torch.nn.Linear(f_tr.shape[1], n_classes)
@@ -89,19 +93,51 @@ def linear_probe(f_tr, y_tr, f_te, y_te, n_classes: int, steps: int = 500, wd: f
         opt.zero_grad()
         torch.nn.functional.cross_entropy(lin(f_tr), y_tr).backward()
         opt.step()
-    return float((lin(f_te).argmax(-1) == y_te).float().mean())
+    with torch.no_grad():
+        return float((lin(f_te).argmax(-1) == y_te).float().mean())
 
 
-def probe(enc: PointEncoder, seed: int = 0) -> dict:
-    """Category accuracy of a linear probe: fit on train objects, score on val+test objects (procedural only)."""
+def probe_data(split_ids: list[str], views: int, seed: int):
+    out = []
+    for oid in tqdm(split_ids, desc="probe clouds", leave=False):
+        a = load_asset(oid)
+        pc = a.point_cloud(seed=0)
+        out.append((a.category, [f"{a.category}:{a.part_names[k]}" for k in range(len(a.part_names))], pc))
+    return out
+
+
+def probe(enc: PointEncoder, seed: int = 0, views: int = 2) -> dict:
+    """Linear probes on frozen tokens, fit on train objects, scored on held-out val+test objects:
+    - category from [max, mean] of the tokens, canonical view and `views` rotated/scaled views per object;
+    - object part (category:part, e.g. mug:handle) from each single token (local geometry)."""
     torch.manual_seed(seed)
-    tr = [(o, c, x) for o, c, x in zip(*library_clouds("train", seeds=(0,))) if o not in PRIMITIVES]
-    te = [(o, c, x) for s in ("val", "test") for o, c, x in zip(*library_clouds(s, seeds=(0,)))]
-    classes = sorted({c for _, c, _ in tr})
-    y = lambda rows: torch.tensor([classes.index(c) for _, c, _ in rows])
-    acc = linear_probe(features(enc, [x for *_, x in tr]), y(tr), features(enc, [x for *_, x in te]), y(te), len(classes))
-    return {"accuracy": acc, "n_train_objects": len(tr), "n_heldout_objects": len(te), "n_classes": len(classes),
-            "chance": float(np.bincount(y(te)).max() / len(te))}
+    rng = np.random.default_rng(seed)
+    enc.eval()
+    tr_ids = [o for o in list_objects(split="train") if o not in PRIMITIVES]
+    te_ids = list_objects(split="val") + list_objects(split="test")
+    data = {"train": probe_data(tr_ids, views, seed), "heldout": probe_data(te_ids, views, seed)}
+    classes = sorted({c for c, _, _ in data["train"]})
+    part_classes = sorted({p for _, names, _ in data["train"] for p in names})
+    feats = {}
+    for k, rows in data.items():
+        F, Y, T, P = [], [], [], []
+        for cat, names, pc in rows:
+            for v in range(1 + views):
+                tok, lab = view_tokens(enc, pc.points, pc.parts, None if v == 0 else rng)
+                F.append(torch.cat([tok.max(0).values, tok.mean(0)]))
+                Y.append(classes.index(cat))
+                if v == 0:
+                    T.append(tok)
+                    P += [part_classes.index(names[i]) if names[i] in part_classes else -1 for i in lab]
+        feats[k] = (torch.stack(F), torch.tensor(Y), torch.cat(T), torch.tensor(P))
+    (f_tr, y_tr, t_tr, p_tr), (f_te, y_te, t_te, p_te) = feats["train"], feats["heldout"]
+    keep = p_te >= 0
+    return {"category_accuracy": linear_probe(f_tr, y_tr, f_te, y_te, len(classes)),
+            "category_chance": float(np.bincount(y_te.numpy()).max() / len(y_te)),
+            "part_accuracy": linear_probe(t_tr, p_tr, t_te[keep], p_te[keep], len(part_classes)),
+            "part_chance": float(np.bincount(p_te[keep].numpy()).max() / int(keep.sum())),
+            "n_categories": len(classes), "n_part_classes": len(part_classes), "views_per_object": 1 + views,
+            "n_train_objects": len(tr_ids), "n_heldout_objects": len(te_ids)}
 
 
 def save_encoder(enc: PointEncoder, out: Path) -> None:
@@ -131,10 +167,18 @@ def main() -> None:
     ap.add_argument("--save-every", type=int, default=100)
     for k, v in EncoderConfig().to_dict().items():
         ap.add_argument(f"--{k.replace('_', '-')}", type=int, default=v)
+    ap.add_argument("--probe-only", action="store_true", help="only (re)run the probes of the saved encoder")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     out = Path(args.out)
+    if args.probe_only:
+        res = {"probe_pretrained": probe(load_encoder(out), args.seed),
+               "probe_random_init": probe(PointEncoder(EncoderConfig(**json.loads((out / "encoder.json").read_text()))).eval(), args.seed)}
+        prev = json.loads((out / "pretrain.json").read_text()) if (out / "pretrain.json").exists() else {}
+        atomic_write_json(out / "pretrain.json", {**prev, **res})
+        print(json.dumps(res, indent=1))
+        return
     cfg = EncoderConfig(**{k: getattr(args, k) for k in EncoderConfig().to_dict()})
     enc, dec = PointEncoder(cfg), MAEDecoder(cfg)
     opt = torch.optim.AdamW([*enc.parameters(), *dec.parameters()], lr=LR, weight_decay=0.05)

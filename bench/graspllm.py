@@ -1,0 +1,105 @@
+"""Multi-GraspLLM speed on this CPU: time per grasp of each decoder, and training tokens/s.
+
+    python bench/graspllm.py [--checkpoint agents/graspllm/checkpoints/cpu_mix] [--n 5] [--threads 1]
+
+Times are process CPU time (time.process_time: wall time on the shared machine measures the neighbours),
+medians over objects x hands, for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
+64 point tokens. Without a checkpoint the same architecture is built untrained (speed does not depend on
+the weights; bounds from docs/datasets/multigraspset_v0). Target: <= 1 s per grasp. Writes
+bench/results/graspllm.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.graspllm.config import get_config
+from agents.graspllm.data import collate, encode_objects
+from agents.graspllm.encoder import EncoderConfig, PointEncoder
+from agents.graspllm.model import GraspLLM
+from agents.graspllm.pretrain import load_encoder
+from dataset_tools.synth.dataset import load_dataset
+from mg_env.cache import atomic_write_json
+from mg_env.objects import load_asset
+
+ROOT = Path(__file__).resolve().parents[1]
+OBJECTS = ["mug_003", "hammer_002", "bottle_004", "cube_6cm", "kettle_004", "knife_007", "bowl_002", "can_000"]
+HANDS = ["allegro", "shadow", "panda"]
+
+
+def time_decoders(model: GraspLLM, n: int) -> dict:
+    out = {}
+    clouds = [load_asset(o).point_cloud() for o in OBJECTS[:n]]
+    for decode in ("ar", "parallel"):
+        per = []
+        for pc, oid in zip(clouds, OBJECTS):
+            for hand in HANDS:
+                q = f"How do you grasp the {oid.split('_')[0]} using the {hand}?"
+                c0 = time.process_time()
+                model.grasp_vector(pc.points, pc.scale, q, hand, decode)
+                per.append(time.process_time() - c0)
+        out[decode] = {"median_s": float(np.median(per)), "max_s": float(np.max(per)), "n": len(per)}
+    c0 = time.process_time()
+    for pc in clouds:
+        model.point_tokens(pc.points, pc.scale)
+    out["encoder_only_s"] = (time.process_time() - c0) / len(clouds)
+    return out
+
+
+def time_training(model: GraspLLM, steps: int = 4) -> dict:
+    """Stage-2 forward + backward tokens/s on the fixture's conversations (LoRA on)."""
+    from agents.graspllm.train import build_sets
+
+    ds = load_dataset(ROOT / "tests/fixtures/synth_dataset")
+    model.enable_lora()
+    seqs = build_sets(model, ds, None)["stage2"]
+    cache = encode_objects(model.encoder, {s.object_id for s in seqs})
+    model.train()
+    tok, cpu = 0, 0.0
+    for i in range(steps):
+        batch = collate(seqs[i * 8:(i + 1) * 8], cache)
+        c0 = time.process_time()
+        loss, st = model.loss(batch)
+        loss.backward()
+        cpu += time.process_time() - c0
+        tok += st["tokens"]
+    model.zero_grad(set_to_none=True)
+    model.eval()
+    return {"tokens_per_cpu_s": tok / cpu, "tokens": tok, "batch": 8,
+            "mean_tokens_per_conversation": tok / (8 * steps)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", default=str(ROOT / "agents/graspllm/checkpoints/cpu_mix"))
+    ap.add_argument("--n", type=int, default=5, help="objects (x 3 hands) per decoder")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    c0 = time.process_time()
+    if (Path(args.checkpoint) / "config.json").exists():
+        model, source = GraspLLM.load(args.checkpoint), args.checkpoint
+    else:
+        bounds = json.loads((ROOT / "docs/datasets/multigraspset_v0/bounds.json").read_text())
+        cfg = get_config("cpu")
+        enc_dir = ROOT / cfg.encoder
+        enc = load_encoder(enc_dir) if (enc_dir / "encoder.safetensors").exists() else PointEncoder(EncoderConfig()).eval()
+        model, source = GraspLLM(cfg, bounds, encoder=enc).eval(), "untrained cpu recipe (no checkpoint)"
+    load_s = time.process_time() - c0
+    res = {"model": source, "config": model.cfg.to_dict(), "threads": args.threads, "load_cpu_s": load_s,
+           "decoders": time_decoders(model, args.n), "training": time_training(model),
+           "cpu": platform.processor() or platform.machine(),
+           "target": "median time per grasp <= 1 s (default recipe)"}
+    out = ROOT / "bench/results/graspllm.json"
+    atomic_write_json(out, res)
+    print(json.dumps(res["decoders"], indent=1), json.dumps(res["training"], indent=1), f"-> {out}")
+
+
+if __name__ == "__main__":
+    main()
