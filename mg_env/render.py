@@ -339,16 +339,20 @@ class _GL:
 
 _gl: _GL | None = None
 _gl_error: RendererUnavailable | None = None
+_gl_pid: int | None = None
 
 
 def gl() -> _GL:
     """The process's renderer; raises RendererUnavailable (every time, cheaply) when there is none.
 
-    MG_ENV_RENDERER=matplotlib forces the fallback (to test it, or on a broken driver).
+    MG_ENV_RENDERER=matplotlib forces the fallback (to test it, or on a broken driver). A forked
+    child (vector envs, dataset workers) makes its own context: GL contexts do not survive fork.
     """
-    global _gl, _gl_error
+    global _gl, _gl_error, _gl_pid
     if os.environ.get("MG_ENV_RENDERER", "") == "matplotlib":
         raise RendererUnavailable("MG_ENV_RENDERER=matplotlib")
+    if _gl_pid != os.getpid():
+        _gl, _gl_error, _gl_pid = None, None, os.getpid()
     if _gl is None and _gl_error is None:
         try:
             _gl = _GL()

@@ -125,6 +125,11 @@ def page_name(e: Entry) -> str:
     return safe_name(f"{e.source}__{e.id}")
 
 
+def _js(value) -> str:
+    """JSON for inside a <script> element ("</" escaped, so no string can close the element)."""
+    return json.dumps(value, separators=(",", ":")).replace("</", "<\\/")
+
+
 def _e(s) -> str:
     return html.escape(str(s), quote=True)
 
@@ -170,7 +175,7 @@ def write_object_js(asset, obj_dir: Path) -> int:
     """objects/<id>.js; returns the number of mesh traces it holds."""
     traces = figure.object_traces(asset)
     js = (f"window.MG_OBJECTS = window.MG_OBJECTS || {{}};\n"
-          f"window.MG_OBJECTS[{json.dumps(asset.object_id)}] = {json.dumps(traces, separators=(',', ':'))};\n")
+          f"window.MG_OBJECTS[{_js(asset.object_id)}] = {_js(traces)};\n")
     (obj_dir / f"{safe_name(asset.object_id)}.js").write_text(js)
     return len(traces)
 
@@ -212,8 +217,7 @@ def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: E
 </div></div>
 <img class="views" src="../img/{name}_views.png" alt="three shaded views of the grasp">
 </main>
-""" + PLOT_JS % {"object": json.dumps(e.object_id), "hand": json.dumps(hand, separators=(",", ":")),
-                 "layout": json.dumps(figure.LAYOUT)}
+""" + PLOT_JS % {"object": _js(e.object_id), "hand": _js(hand), "layout": _js(figure.LAYOUT)}
     scripts = (f'<script src="../assets/plotly.min.js"></script>\n'
                f'<script src="../objects/{safe_name(e.object_id)}.js"></script>\n')
     return _page(f"{e.id}: {spec.title} on {e.object_id}", body, 1, scripts)
