@@ -232,6 +232,33 @@ def test_equal_grasps_equal_infos_in_one_env(envs):
     assert infos[0] == infos[1]
 
 
+def test_a_hand_without_a_model_source_is_built_from_its_tree():
+    """A registered hand MuJoCo has no file recipe for: built from the KinematicTree, same frames, same verdicts."""
+    import dataclasses
+
+    from mg_env.hands import register_hand
+
+    spec = register_hand(dataclasses.replace(HANDS["allegro"], name="allegro_from_tree"))
+    try:
+        obj, ref = good_grasps()["allegro"]
+        s = MujocoScene(spec)
+        s.set_object(load_asset(obj))
+        assert s.model.nbody == MujocoScene(HANDS["allegro"]).model.nbody
+        T, q = _random_pose(np.random.default_rng(2), 7), spec.joint_limits.mean(1)
+        s.set_hand(T, spec.tree_qpos(q))
+        for link, P in spec.link_poses(T, q).items():
+            np.testing.assert_allclose(s.link_pose(link), P, atol=1e-9)
+        from mg_env.protocols import run_trial
+
+        g = Grasp(spec.name, ref.position, ref.rotation, ref.joints)
+        s.reset()
+        assert run_trial(s, g)["success"]
+        s.reset()
+        assert not run_trial(s, Grasp(spec.name, ref.position + [0.3, 0, 0], ref.rotation, ref.joints))["success"]
+    finally:
+        HANDS.pop(spec.name)
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="condim"):
         MujocoConfig(condim=2)

@@ -12,7 +12,8 @@ What is shared with the PhysX scene and what is not:
   which MuJoCo builds itself from the installed files: Allegro and the Panda gripper through
   MuJoCo's own URDF compiler from the mani-skill URDFs, Shadow from gymnasium-robotics' MJCF
   (forearm, tendons, actuators, sensors and contact pairs removed). `mg_env.hands` parses the same
-  files with its own reader; the frames test checks that both agree.
+  files with its own reader; the frames test checks that both agree. A hand without an entry in
+  `MODEL_SOURCES` (e.g. one registered later) is built from its `KinematicTree` instead.
 
 Every MuJoCo parameter is in `MujocoConfig`, with its value and the reason for it.
 """
@@ -129,6 +130,44 @@ def _shadow_spec() -> mujoco.MjSpec:
     return mujoco.MjSpec.from_string(xml)
 
 
+def _tree_spec(tree) -> mujoco.MjSpec:
+    """A hand with no MuJoCo source of its own, built from our `KinematicTree` (its parsed geometry,
+    masses and joints): MuJoCo's contacts and solver stay independent, the model reading does not."""
+    s = mujoco.MjSpec()
+    s.compiler.degree = False
+    bodies = {}
+
+    def add_link(parent, name: str, T: np.ndarray):
+        b = parent.add_body()
+        b.name, b.pos, b.quat = name, T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+        link = tree.links[name]
+        b.explicitinertial = True
+        b.mass, b.ipos = max(link.mass, 0.01), link.com  # the PhysX scene's floors
+        b.inertia = np.maximum(np.asarray(link.inertia, dtype=np.float64), 1e-7)
+        for k, geom in enumerate(link.geoms):
+            g = b.add_geom()
+            g.pos, g.quat = geom.pose[:3, 3], Rotation.from_matrix(geom.pose[:3, :3]).as_quat()[[3, 0, 1, 2]]
+            if geom.type == "mesh":
+                m = s.add_mesh()
+                m.name, m.file, m.scale = f"{name}_mesh_{k}", geom.mesh_path, geom.size
+                g.type, g.meshname = mujoco.mjtGeom.mjGEOM_MESH, m.name
+            else:
+                g.type = getattr(mujoco.mjtGeom, f"mjGEOM_{geom.type.upper()}")
+                g.size[: len(geom.size)] = geom.size
+        bodies[name] = b
+        return b
+
+    add_link(s.worldbody, tree.root, np.eye(4))
+    for j in tree.joints:
+        b = add_link(bodies[j.parent], j.child, j.origin)
+        if j.type != "fixed":
+            jt = b.add_joint()
+            jt.name, jt.axis = j.name, j.axis
+            jt.type = mujoco.mjtJoint.mjJNT_HINGE if j.type == "revolute" else mujoco.mjtJoint.mjJNT_SLIDE
+            jt.limited, jt.range = mujoco.mjtLimited.mjLIMITED_TRUE, [j.lower, j.upper]
+    return s
+
+
 MODEL_SOURCES = {
     "allegro": lambda: _urdf_spec("mani_skill", "assets/robots/allegro/allegro_hand_right.urdf"),
     "panda": lambda: _urdf_spec("mani_skill", "assets/robots/panda/panda_v2_gripper.urdf"),
@@ -173,9 +212,6 @@ class MujocoScene:
 
     def __init__(self, spec: HandSpec, physics: PhysicsConfig | None = None,
                  config: MujocoConfig | dict | None = None):
-        if spec.name not in MODEL_SOURCES:
-            raise ValueError(f"MujocoScene: no MuJoCo model source for hand {spec.name!r}; "
-                             f"known: {sorted(MODEL_SOURCES)} (add one to mg_env.engines.mujoco.MODEL_SOURCES)")
         self.spec, self.physics, self.config = spec, PhysicsConfig.make(physics), MujocoConfig.make(config)
         ratio = self.config.sim_hz / self.physics.control_hz
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -209,7 +245,7 @@ class MujocoScene:
         s.compiler.degree = False
         s.compiler.balanceinertia = True  # some Allegro URDF inertias break A + B >= C; MuJoCo refuses them
 
-        src = MODEL_SOURCES[spec.name]()
+        src = MODEL_SOURCES[spec.name]() if spec.name in MODEL_SOURCES else _tree_spec(spec.tree)
         _clean_hand(src, set(self.tree_joints))
         root = src.body(spec.tree.root)
         if root is None:
