@@ -9,8 +9,9 @@
 A trajectory is what the env records at its control rate: a list of frames
 `{"t": seconds, "phase": str, "object": 4x4 world pose, "links": {link name: 4x4 world pose}}`.
 Each picture is a shaded render (mg_env.render) of those poses, with the contacts of that moment,
-seen from one fixed camera that frames the whole trial, so that a falling object leaves the frame
-the way it left the hand.
+seen from one fixed camera that frames the hand and the object while the object stays near where
+it started (`camera_bounds`): a lift stays in the picture, an object pulled or knocked far away
+leaves it, the way it left the hand.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from .hands import HandSpec
 MAX_FRAMES = 60  # pictures per animation (frames are picked evenly in time): ~4 s at 15 fps
 FPS = 15
 HOLD_LAST_S = 1.5  # the last picture stays this long, so the outcome can be read
+CAMERA_REACH = 2.0  # frames whose object moved more than this x the scene radius are not framed
 
 
 def pick_frames(frames: list[dict], max_frames: int = MAX_FRAMES) -> list[dict]:
@@ -55,6 +57,19 @@ def trial_scenes(spec: HandSpec, asset, frames: list[dict], contacts: bool = Tru
     return out
 
 
+def camera_bounds(frames: list[dict], scenes: list[R.Scene], reach: float = CAMERA_REACH) -> np.ndarray:
+    """What the fixed camera frames: every frame whose object is within `reach` x the first
+    scene's radius of where it started (a lift stays in the picture, an object knocked or pulled
+    far away leaves it)."""
+    b0 = scenes[0].bounds()
+    r0 = float(np.linalg.norm(b0[1] - b0[0])) / 2
+    o0 = np.asarray(frames[0]["object"])[:3, 3]
+    near = [s.bounds() for f, s in zip(frames, scenes)
+            if np.linalg.norm(np.asarray(f["object"])[:3, 3] - o0) <= reach * r0]
+    b = np.stack(near)
+    return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
+
+
 def render_trial(spec: HandSpec, asset, frames: list[dict], size: tuple[int, int] = (420, 420),
                  max_frames: int = MAX_FRAMES, title: str = "", result: str = "",
                  contacts: bool = True) -> list[np.ndarray]:
@@ -63,8 +78,7 @@ def render_trial(spec: HandSpec, asset, frames: list[dict], size: tuple[int, int
     check_frames(frames)
     frames = pick_frames(frames, max_frames)
     scenes = trial_scenes(spec, asset, frames, contacts)
-    b = np.stack([s.bounds() for s in scenes])
-    bounds = np.stack([b[:, 0].min(0), b[:, 1].max(0)])
+    bounds = camera_bounds(frames, scenes)
     wrist = np.asarray(frames[0]["links"][spec.tree.root])
     _, elev, azim = R.views_for(spec, wrist)[0]
     legend: dict[str, str] = {}

@@ -91,13 +91,17 @@ def test_expected_mesh_count_is_parts_plus_fingers(dataset_site):
     assert f'data-expected-meshes="{want}"' in page
 
 
-def test_records_open_in_the_viewer_with_filters(records, tmp_path):
-    assert viewer_main([str(records), "--out", str(tmp_path), "--no-progress"]) == 0
+def test_records_open_in_the_viewer_with_filters_and_an_animated_failure(records, tmp_path):
+    assert viewer_main([str(records), "--out", str(tmp_path), "--no-progress", "--animate", "1"]) == 0
     index = (tmp_path / "index.html").read_text()
     assert index.count('data-success="false"') == 1 and index.count('data-success="true"') == 1
     for key in ("source", "hand", "category", "success", "level"):
         assert f'id="f-{key}"' in index
     assert "no hand link touches" in index
+    gifs = list((tmp_path / "img").glob("*_trial.gif"))
+    assert len(gifs) == 1 and "-2_trial" in gifs[0].name  # the failure (record 2) is the one animated
+    page = (tmp_path / "grasps" / gifs[0].name.replace("_trial.gif", ".html")).read_text()
+    assert "re-simulated with the default protocol: failed" in page
 
 
 def test_bad_records_name_the_missing_field(tmp_path):

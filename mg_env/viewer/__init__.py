@@ -18,17 +18,18 @@ from .site import write_site
 
 
 def build_site(sources: list[str | Path], out: str | Path, per_group: int = 4, limit: int = 200,
-               seed: int = 0, progress: bool = True) -> Path:
+               seed: int = 0, progress: bool = True, animate: int = 0) -> Path:
     """Read every source, pick at most `per_group` grasps per (source, object, hand) and `limit` in
-    all, and write the site into `out`; returns the path of index.html."""
+    all, and write the site into `out`; returns the path of index.html. `animate`: that many
+    grasps (failures first) are re-simulated and their trial shown as an animation."""
     entries: list[Entry] = []
     for s in sources:
         entries += load_entries(s)
     if not entries:
         raise ValueError(f"no grasps in {[str(s) for s in sources]}")
-    if per_group < 1 or limit < 1:
-        raise ValueError(f"per_group and limit must be >= 1, got {per_group} and {limit}")
-    return write_site(pick(entries, per_group, limit, seed), out, [str(s) for s in sources], progress)
+    if per_group < 1 or limit < 1 or animate < 0:
+        raise ValueError(f"per_group and limit must be >= 1 and animate >= 0, got {per_group}, {limit}, {animate}")
+    return write_site(pick(entries, per_group, limit, seed), out, [str(s) for s in sources], progress, animate)
 
 
 __all__ = ["Entry", "build_site", "load_entries"]

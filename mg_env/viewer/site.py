@@ -7,6 +7,7 @@ package), so the site opens from disk with no network: `file://.../site/index.ht
     site/grasps/<id>.html         one grasp: 3D view, pictures, instruction / conversation, contacts, metrics
     site/objects/<object>.js      the object's mesh traces, shared by its grasp pages
     site/img/<id>_thumb.png, <id>_views.png   shaded renders (matplotlib pictures when no renderer)
+    site/img/<id>_trial.gif       with --animate N: the trial of N grasps (failures first), re-simulated
     site/assets/                  plotly.min.js, style.css, gallery.js
 """
 from __future__ import annotations
@@ -16,6 +17,8 @@ import json
 import re
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 from PIL import Image
 from tqdm import tqdm
@@ -54,6 +57,7 @@ table.metrics td { padding: 1px 10px 1px 0; font-size: 14px; }
 .turn { padding: 5px 8px; border-radius: 6px; margin: 4px 0; font-size: 14px; white-space: pre-wrap; }
 .human { background: #e8f0fe; } .gpt { background: #eef7ea; }
 img.views { max-width: 100%; margin-top: 12px; border: 1px solid #ddd; }
+img.trial { border: 1px solid #ddd; }
 .summary td, .summary th { padding: 2px 10px; text-align: left; font-size: 14px; }
 """
 
@@ -171,6 +175,23 @@ def write_pictures(e: Entry, asset, img_dir: Path) -> None:
                        title=f"{spec.title} on {e.object_id}", asset=asset)
 
 
+def write_animation(e: Entry, asset, img_dir: Path, envs: dict) -> str:
+    """Re-simulate the grasp (default protocol, recorded) and write <name>_trial.gif; returns the
+    re-simulated outcome in words (it may differ from the record's when the protocol differs)."""
+    from ..animation import save_trial_gif
+    from ..envs.grasp_env import MultiGraspEnv
+
+    if e.hand not in envs:
+        envs[e.hand] = MultiGraspEnv(hand=e.hand, objects=[e.object_id], record=True, metrics=None)
+    env = envs[e.hand]
+    env.reset(seed=0, options={"object": e.object_id})
+    _, reward, _, _, info = env.step(np.asarray(e.grasp, dtype=np.float32))
+    outcome = "success" if reward else f"failed: {info['failure']}"
+    save_trial_gif(env.spec_hand, asset, env.last_trajectory, img_dir / f"{page_name(e)}_trial.gif",
+                   result=outcome, size=(360, 360), max_frames=45)
+    return outcome
+
+
 def write_object_js(asset, obj_dir: Path) -> int:
     """objects/<id>.js; returns the number of mesh traces it holds."""
     traces = figure.object_traces(asset)
@@ -181,7 +202,8 @@ def write_object_js(asset, obj_dir: Path) -> int:
 
 
 # --- pages -------------------------------------------------------------------------------------------
-def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: Entry | None) -> str:
+def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: Entry | None,
+               trial: str | None = None) -> str:
     spec = get_hand(e.hand)
     g = Grasp.from_vector(spec, e.grasp)
     hand = figure.grasp_traces(spec, g, asset)
@@ -216,11 +238,19 @@ def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: E
 <details><summary>grasp vector ({len(e.grasp)} values)</summary><code>{_e(' '.join(f'{x:.5f}' for x in e.grasp))}</code></details>
 </div></div>
 <img class="views" src="../img/{name}_views.png" alt="three shaded views of the grasp">
+{_trial_html(name, trial)}
 </main>
 """ + PLOT_JS % {"object": _js(e.object_id), "hand": _js(hand), "layout": _js(figure.LAYOUT)}
     scripts = (f'<script src="../assets/plotly.min.js"></script>\n'
                f'<script src="../objects/{safe_name(e.object_id)}.js"></script>\n')
     return _page(f"{e.id}: {spec.title} on {e.object_id}", body, 1, scripts)
+
+
+def _trial_html(name: str, trial: str | None) -> str:
+    if trial is None:
+        return ""
+    return (f'<h3 style="font-size:15px">The trial, re-simulated with the default protocol: {_e(trial)}</h3>'
+            f'<img class="trial" src="../img/{name}_trial.gif" alt="animation of the physical trial">')
 
 
 def _select(key: str, values: list[str]) -> str:
@@ -281,15 +311,18 @@ def plotly_js() -> Path:
     return p
 
 
-def write_site(entries: list[Entry], out: str | Path, sources: list[str], progress: bool = True) -> Path:
-    """Write the site for `entries` into `out`; returns the path of index.html."""
+def write_site(entries: list[Entry], out: str | Path, sources: list[str], progress: bool = True,
+               animate: int = 0) -> Path:
+    """Write the site for `entries` into `out`; returns the path of index.html. The first `animate`
+    entries, failures first, also get an animation of their trial, re-simulated."""
     out = Path(out)
     for sub in ("assets", "grasps", "objects", "img"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     shutil.copyfile(plotly_js(), out / "assets" / "plotly.min.js")
     (out / "assets" / "style.css").write_text(CSS)
     (out / "assets" / "gallery.js").write_text(GALLERY_JS)
-    n_obj_meshes = {}
+    n_obj_meshes, envs = {}, {}
+    animated = {id(e) for e in sorted(entries, key=lambda e: e.success is not False)[:animate]}
     for k, e in enumerate(tqdm(entries, desc="viewer", unit="grasp", disable=not progress)):
         asset = load_asset(e.object_id)
         e.category = e.category or asset.category
@@ -300,8 +333,9 @@ def write_site(entries: list[Entry], out: str | Path, sources: list[str], progre
         if e.object_id not in n_obj_meshes:
             n_obj_meshes[e.object_id] = write_object_js(asset, out / "objects")
         write_pictures(e, asset, out / "img")
+        trial = write_animation(e, asset, out / "img", envs) if id(e) in animated else None
         page = grasp_page(e, asset, n_obj_meshes[e.object_id], entries[k - 1] if k else None,
-                          entries[k + 1] if k + 1 < len(entries) else None)
+                          entries[k + 1] if k + 1 < len(entries) else None, trial)
         (out / "grasps" / f"{page_name(e)}.html").write_text(page)
     (out / "index.html").write_text(index_page(entries, sources))
     return out / "index.html"
