@@ -75,47 +75,11 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     t0 = time.perf_counter()
     asset = load_asset(object_id)
     filt = PhysicsFilter(hand, object_id)
-    kept: list[tuple] = []  # (grasp, info, energy)
-    t_gen = t_filter = 0.0
-    n_cand = 0
-    max_tests = p["max_tests_factor"] * k
-    if hand in DEX_HANDS:
-        from .synth.optimizer import DexOptimizer, OptimConfig
-        from mg_env.grasp import Grasp
+    from .synth.generate import generate
 
-        # CUDA when present (`device=None`), else CPU; results are deterministic per device.
-        opt = DexOptimizer(hand, OptimConfig(batch=p["batch"], steps=p["steps"]), device=p.get("device"))
-        for _ in range(p["max_rounds"]):
-            if len(kept) >= k or filt.n_tested >= max_tests:
-                break
-            t = time.perf_counter()
-            res = opt.run(asset, seed=int(rng.integers(2**31)))
-            t_gen += time.perf_counter() - t
-            n_cand += len(res["grasps"])
-            order = [i for i in np.argsort(res["energy"]["total"], kind="stable") if res["selected"][i]]
-            t = time.perf_counter()
-            for i in order:
-                if len(kept) >= k or filt.n_tested >= max_tests:
-                    break
-                ok, g, info = filt.test(Grasp.from_vector(hand, res["grasps"][i]))
-                if ok:
-                    kept.append((g, info, float(res["energy"]["total"][i])))
-            t_filter += time.perf_counter() - t
-    else:
-        from .synth.gripper import AntipodalSampler
-
-        t = time.perf_counter()
-        cands = AntipodalSampler(filt.env.physics).sample(asset, p["panda_candidates_factor"] * k, rng)
-        t_gen += time.perf_counter() - t
-        n_cand = len(cands)
-        t = time.perf_counter()
-        for g in cands:
-            if len(kept) >= k or filt.n_tested >= max_tests:
-                break
-            ok, g2, info = filt.test(g)
-            if ok:
-                kept.append((g2, info, None))
-        t_filter += time.perf_counter() - t
+    # the generator and its hints come from the hand's HandSpec (synth/generate.py); CUDA when present
+    gen = generate(asset, hand, k, rng, filt, p)
+    kept, n_cand, t_gen, t_filter = gen.kept, gen.n_candidates, gen.t_generate, gen.t_filter  # CPU s
     filt.close()
     t = time.perf_counter()
     rows = [grasp_row(asset, hand, j, g, info, energy) for j, (g, info, energy) in enumerate(kept)]

@@ -6,12 +6,11 @@
 The default test (protocol "hold") credits holding only: after the hand closes on the floating
 object, a load of the object's weight pulls it along six directions of the HAND frame in turn
 (out of the palm first), each from the same closed state; the object must stay in the hand in all
-six. Why, measured on the reference grasps, open-palm carries and a 54-object build (see
-docs/physics.md, "Choosing the default test"):
-- "lift" (world-up lift, the old default) credited 14 of 18 palm-up open-hand carries; "hold"
-  rejects them all (a palm that faces up is pulled out of, whichever way the hand faces).
-- "hold" costs 6 x `load_time` of simulation after closing: with 0.3 s per direction a step costs
-  about as much as the old lift (0.35 s lift + 0.25 s hold) plus half.
+six. Why, measured (docs/physics.md, "Choosing the default test"):
+- the old default "lift" (world-up lift) credited 45 of 54 palm-up open-hand Allegro carries
+  (Shadow 9, Panda 11; `bench/carries.py`); "hold" rejects all 162;
+- "hold" costs 1.5-2x the old lift per successful trial in CPU time (Allegro 83 ms against 49 ms,
+  `bench/step.py`); a failed candidate stops at its first failed direction.
 """
 from __future__ import annotations
 

@@ -23,6 +23,7 @@ The engine has no gravity: every load, gravity included, is a force on the objec
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,6 +86,11 @@ class Trial:
         """Hand links within `touch_distance` of the object, sorted."""
         d = self.physics.touch_distance
         return sorted(l for l, sep, _ in self.scene.hand_object_contacts() if sep <= d)
+
+
+def failure_kind(failure: str) -> str:
+    """`info["failure"]` without its numbers, for counting: "object slipped under the load out of the palm (wrist +x)"."""
+    return re.sub(r"\s*[<>]?\s*-?\d+(\.\d+)?\s*(mm|cm|deg)\b", "", failure).strip()
 
 
 def _lerp(a: np.ndarray, b: np.ndarray, n: int):

@@ -47,7 +47,7 @@ def test_fixture_loader_typed_records():
     for g in ds.grasps:
         assert g.grasp.to_vector().shape == (get_hand(g.hand).grasp_dim,)
         assert isinstance(g.contact_fingers, dict) and isinstance(g.contact_text_detailed, str)
-        assert g.max_penetration <= 0.003 and g.lift_height > 0.1
+        assert g.max_penetration <= 0.003 and g.drift < 0.02  # held under the six loads of "hold"
     for hand, b in ds.bounds.items():
         assert len(b["lower"]) == len(b["upper"]) == get_hand(hand).grasp_dim
         assert all(lo <= hi for lo, hi in zip(b["lower"], b["upper"]))

@@ -281,3 +281,75 @@ def test_vector_env_evaluates_every_step(mode):
             assert reward.tolist() == [1.0, 0.0] and terminated.all()
     finally:
         venv.close()
+
+
+# --- env hygiene -------------------------------------------------------------------------------
+def test_close_releases_the_scene():
+    env = make("panda", "cube_4cm", metrics=None)
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(GOOD["panda"][1])
+    with pytest.raises(RuntimeError, match="closed"):
+        env.reset(seed=0)
+    env.close()  # twice is fine
+
+
+@pytest.mark.parametrize("value", [1e30, 3.2, -4.0])
+def test_rotation_out_of_range(panda_env, value):
+    v = GOOD["panda"][1].to_vector().astype(np.float64)
+    v[4] = value
+    with pytest.raises(ValueError, match=r"rotation.*\[-pi, pi\]"):
+        panda_env.step(v)
+
+
+@pytest.mark.parametrize("bad", ["a grasp", [1j] * 7, [None] * 7, {"x": 1}])
+def test_non_numeric_actions_raise_type_error(panda_env, bad):
+    with pytest.raises(TypeError, match="grasp"):
+        panda_env.step(bad)
+
+
+def test_reset_options_checked(panda_env):
+    with pytest.raises(TypeError, match="options must be a dict"):
+        panda_env.reset(options=["cube_4cm"])
+    with pytest.raises(ValueError, match="not an object of this env.*cube_4cm"):
+        panda_env.reset(options={"object": "sphere_6cm"})  # a real object, but not this env's
+    with pytest.raises(ValueError, match="at most 2048"):
+        panda_env.reset(options={"instruction": "x" * 2049})
+
+
+@pytest.mark.parametrize("physics, match", [
+    ({"sim_hz": 0}, "sim_hz must be > 0"),
+    ({"friction": -0.5}, "friction must be >= 0"),
+    ({"friction": float("nan")}, "friction must be a finite number"),
+    ({"load_time": "long"}, "load_time must be a finite number"),
+    ({"control_hz": 500.0}, "control_hz"),
+])
+def test_physics_values_range_checked(physics, match):
+    with pytest.raises(ValueError, match=match):
+        make("panda", "cube_4cm", physics=physics)
+
+
+def test_physics_must_be_a_dict_or_config():
+    with pytest.raises(TypeError, match="PhysicsConfig or a dict"):
+        make("panda", "cube_4cm", physics=[("friction", 1.0)])
+
+
+def test_hand_observation_is_stable():
+    """The `hand` index and its space do not change when another hand is registered later."""
+    env = make("shadow", "cube_4cm", metrics=None)
+    assert env.observation_space["hand"].n == mg_env.hands.MAX_HANDS
+    assert env.reset(seed=0)[0]["hand"] == list(mg_env.HANDS).index("shadow") == 1
+
+
+def test_record_keeps_the_trial_poses():
+    obj, g = GOOD["panda"]
+    env = make("panda", obj, metrics=None, record=True)
+    env.reset(seed=0)
+    info = env.step(g)[4]
+    frames = env.unwrapped.last_trajectory
+    phases = [f["phase"] for f in frames]
+    assert phases[0] == "pre-grasp" and "close" in phases and phases[-1].startswith("load")
+    assert len(frames) == info["sim_time"] * env.unwrapped.physics.control_hz + 1
+    assert set(frames[0]["links"]) == set(mg_env.get_hand("panda").tree.links)
+    assert frames[0]["object"].shape == (4, 4)

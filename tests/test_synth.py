@@ -87,7 +87,8 @@ def test_gripper_sampler_panda_lifts():
 def test_filter_records_info_and_rounds():
     filt = PhysicsFilter("panda", "cube_4cm")
     ok, g, info = filt.test(Grasp("panda", [0, 0, 0.105], [np.pi, 0, 0], [0.04]))
-    assert ok and info["success"] and info["max_penetration"] <= filt.max_penetration
+    assert ok and info["success"] and info["max_penetration"] <= filt.env.physics.max_initial_penetration
+    assert len(info["closed_grasp"]) == 7  # the hand as closed, for the contact annotation
     assert np.allclose(g.to_vector(), np.round(g.to_vector(), 5))
     ok, _, info = filt.test(Grasp("panda", [0, 0, 0.3], [np.pi, 0, 0], [0.04]))  # misses the object
     assert not ok and not info["success"]

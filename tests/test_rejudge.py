@@ -1,0 +1,36 @@
+"""Re-judging a dataset with the current default test keeps the grasps that hold and drops the rest."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from dataset_tools.rejudge import rejudge
+from dataset_tools.synth.dataset import load_dataset, read_rows, write_parquet
+
+FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
+
+
+def test_rejudge_drops_a_spoiled_grasp_and_keeps_the_rest(tmp_path):
+    src = tmp_path / "src"
+    shutil.copytree(FIXTURE, src)
+    shard = src / "shards" / "cube_6cm__panda.parquet"
+    rows = read_rows(shard)
+    assert len(rows) >= 2
+    spoiled = np.asarray(rows[0]["grasp"])
+    spoiled[0] += 0.3  # 30 cm away: nothing to hold
+    rows[0]["grasp"] = spoiled.tolist()
+    write_parquet(shard, rows)
+
+    summary = rejudge(src, tmp_path / "dst", objects=["cube_6cm"], progress=False)
+    panda = summary["panda"]
+    assert panda["before"] == len(rows) and panda["after"] == len(rows) - 1
+    assert panda["failures"] == {"no hand link touches the object after closing": 1}
+    assert summary["allegro"]["survival"] == 1.0  # the fixture was judged by this very test
+
+    ds = load_dataset(tmp_path / "dst")
+    assert {g.object_id for g in ds.grasps} == {"cube_6cm"}
+    kept = [g for g in ds.grasps if g.hand == "panda"]
+    assert len(kept) == len(rows) - 1 and not any(np.allclose(g.vector, spoiled) for g in kept)
+    card = json.loads((tmp_path / "dst" / "rejudge.json").read_text())
+    assert card["per_hand"]["panda"]["after"] == len(rows) - 1
