@@ -189,3 +189,27 @@ def test_point_encoder_shapes_and_fps():
     assert idx.shape == (2, 16) and all(len(set(r.tolist())) == 16 for r in idx)
     with pytest.raises(ValueError, match="256"):
         enc.prepare(torch.randn(1, 100, 3))
+
+
+def test_chat_constrains_every_grasp_it_writes(ds):
+    """A chat answer that emits a hand token continues with exactly that hand's bins (here the hand
+    token's output row is made to win, so the first thing written is a Panda grasp)."""
+    m = GraspLLM(get_config("tiny"), ds.bounds)
+    o = obs_of("cube_6cm", "panda")
+    tokens, s = m.point_tokens(o["points"], o["scale"])
+    with torch.no_grad():
+        h, _ = m.hidden(m.embed(torch.tensor([m.fmt.user_turn("Grasp it.", True)]), tokens, s))
+        m.new_emb.weight[m.vocab.hand("panda") - m.vocab.base_vocab] = 10 * h[0, -1]
+    text, grasps = m.chat(o["points"], o["scale"], ["Grasp it."], max_new=3)
+    assert text.startswith("<hand:panda> <grasp>") and grasps and grasps[0][0] == "panda"
+    for hand, v in grasps:
+        assert v.shape == (get_hand(hand).grasp_dim,)
+        Grasp.from_vector(hand, v).validated()
+    # a history in the dataset's text form encodes to the ids training used for the same answer
+    conv = next(c for c in ds.conversations if c.type == "cross_hand")
+    seq = m.fmt.conversation(conv, {g.grasp_id: (g.hand, g.vector) for g in ds.grasps}, 10_000)
+    u = m.fmt.user_turn(conv.conversations[0]["value"], True)
+    a = m.fmt.answer_ids(conv.conversations[1]["value"])
+    assert seq.ids[:len(u) + len(a)] == u + a
+    with pytest.raises(ValueError, match="alternate"):
+        m.chat(o["points"], o["scale"], ["a", "b"])

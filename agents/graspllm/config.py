@@ -28,7 +28,7 @@ class GraspLLMConfig:
     # --- training ------------------------------------------------------------------------------------
     stage1: bool = True  # ablation flag: alignment stage before instruction tuning
     stage1_lr: float = 2e-3  # paper
-    stage2_lr: float = 2e-4  # LoRA needs ~10x the paper's full fine-tuning rate (2e-5)
+    stage2_lr: float = 5e-4  # LoRA needs 10-25x the paper's full fine-tuning rate (2e-5); high end: few steps on CPU
     stage1_epochs: float = 3.0  # paper
     stage2_epochs: float = 3.0  # paper
     stage1_minutes: float = 0.0  # time box per stage (0 = none); the CPU recipe stops at whichever comes first
@@ -38,7 +38,7 @@ class GraspLLMConfig:
     batch_size: int = 8
     max_len: int = 320  # tokens; longer conversations are cut at a turn boundary
     parallel_weight: float = 1.0  # weight of the one-pass decoder's loss next to next-token CE
-    warmup_steps: int = 20
+    warmup_steps: int = 5  # linear warm-up; short because a time-boxed CPU stage has ~100 steps
     weight_decay: float = 0.0
     seed: int = 0
     threads: int = 1  # torch threads (5 engineers share 2 cores)
@@ -59,7 +59,7 @@ CONFIGS: dict[str, GraspLLMConfig] = {
     # (the paper fine-tunes Vicuna-7B fully; with a 135M model either fits a GPU). Needs an encoder
     # pretrained with 512 groups x 384 (pretrain.py --n-points 8192 --n-groups 512 --width 384 --depth 12).
     "paper": GraspLLMConfig(n_layers=0, n_last=0, encoder="agents/graspllm/checkpoints/encoder_paper", lora_rank=64,
-                            lora_alpha=128, stage2_lr=2e-5 * 10, batch_size=16, max_len=1024, threads=8),
+                            lora_alpha=128, stage2_lr=2e-4, warmup_steps=100, batch_size=16, max_len=1024, threads=8),
 }
 
 

@@ -83,6 +83,28 @@ class Formatter:
             labels += [IGNORE] * len(u) + ans
         return Sequence(ids, labels, conv.object_id, grasps)
 
+    def answer_ids(self, answer: str) -> list[int]:
+        """An assistant turn in the dataset's text form -> ids (grasps from their printed numbers)."""
+        ids, pos = [], 0
+        for m in GRASP_RE.finditer(answer):
+            hand = m.group(1)
+            nums = [float(x) for x in m.group(0).split("<grasp>")[1].split("</grasp>")[0].split()]
+            ids += self.text(answer[pos:m.start()]) + self.grasp_ids(hand, nums)[0]
+            pos = m.end()
+        return ids + self.text(answer[pos:] + "<|im_end|>\n")
+
+    def render(self, pieces: list[tuple]) -> str:
+        """Generated pieces [("tok", id) | ("grasp", hand, vector)] -> text in the dataset's form."""
+        text, buf = "", []
+        for p in pieces:
+            if p[0] == "tok":
+                buf.append(p[1])
+                continue
+            text += self.tok.decode(buf) if buf else ""
+            buf = []
+            text += f"<hand:{p[1]}> <grasp>" + " ".join(f"{x:.5f}" for x in p[2]) + "</grasp>"
+        return (text + (self.tok.decode(buf) if buf else "")).strip()
+
     def grasp_prompt(self, question: str, hand: str) -> list[int]:
         """Inference prompt: the question, then the answer forced to start with the hand token."""
         return self.user_turn(question, first=True) + ([self.vocab.hand(hand)] if self.hand_token else [])

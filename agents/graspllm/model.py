@@ -120,13 +120,22 @@ class GraspLLM(nn.Module):
         x = self.embed(batch["ids"], batch["points"], batch["scales"])
         h, _ = self.hidden(x, batch["mask"])
         lab = batch["labels"]
-        sel = lab != IGNORE
-        logits = h[sel] @ self.out_weight().T  # only labelled positions pay the vocabulary projection
-        ce = F.cross_entropy(logits, lab[sel])
-        stats = {"ce": ce.item(), "tokens": int(batch["mask"].sum())}
-        is_bin = lab[sel] >= self.vocab.bin0
+        # Bin positions are scored over the bin tokens only, as the constrained decoder reads them;
+        # text positions (incl. the hand token) over the whole vocabulary. Only labelled positions pay
+        # the vocabulary projection.
+        is_bin = lab >= self.vocab.bin0
+        txt = (lab != IGNORE) & ~is_bin
+        terms = []
+        if txt.any():
+            terms.append(F.cross_entropy(h[txt] @ self.out_weight().T, lab[txt], reduction="sum"))
+        stats = {"tokens": int(batch["mask"].sum())}
         if is_bin.any():
-            stats["bin_acc"] = float((logits[is_bin].argmax(-1) == lab[sel][is_bin]).float().mean())
+            bl = self.bin_logits(h[is_bin])
+            target = lab[is_bin] - self.vocab.bin0
+            terms.append(F.cross_entropy(bl, target, reduction="sum"))
+            stats["bin_acc"] = float((bl.argmax(-1) == target).float().mean())
+        ce = torch.stack(terms).sum() / max(int(txt.sum() + is_bin.sum()), 1)
+        stats["ce"] = ce.item()
         par = torch.zeros(())
         if batch["queries"] and self.cfg.parallel_weight > 0:
             terms = []
@@ -182,6 +191,52 @@ class GraspLLM(nn.Module):
     def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
         tokens, s = self.point_tokens(points, scale)
         return self.binner.decode(get_hand(hand).name, self.decode_bins(tokens, s, question, hand, decode, **kw))
+
+    @torch.no_grad()
+    def chat(self, points, scale, turns: list[str], max_new: int = 96) -> tuple[str, list[tuple[str, np.ndarray]]]:
+        """Answer the last human turn of a conversation about one object (multi-round, any hands).
+
+        `turns` alternates human, assistant, ..., human; earlier assistant turns are given in the dataset's
+        text form (grasps as `<hand:h> <grasp>v1 ... vN</grasp>`). Greedy text; after a hand token the
+        decoder is constrained to exactly that hand's number of bins. Returns (answer text in the same
+        form, [(hand, grasp vector)])."""
+        from transformers import DynamicCache
+
+        if len(turns) % 2 != 1:
+            raise ValueError("turns must alternate human, assistant, ..., and end with a human turn")
+        tokens, s = self.point_tokens(points, scale)
+        ids = []
+        for t in range(0, len(turns) - 1, 2):
+            ids += self.fmt.user_turn(turns[t], first=(t == 0)) + self.fmt.answer_ids(turns[t + 1])
+        ids += self.fmt.user_turn(turns[-1], first=not ids)
+        end = self.fmt.text("<|im_end|>")[-1]
+        V0, bin0 = self.vocab.base_vocab, self.vocab.bin0
+        hand_ids = {self.vocab.hand(h): h for h in self.binner.hands}
+        cache = DynamicCache()
+        h, cache = self.hidden(self.embed(torch.tensor([ids]), tokens, s), cache=cache)
+        out, grasps = [], []
+        while len(out) < max_new:
+            logits = h[0, -1] @ self.out_weight().T
+            logits[bin0:] = -float("inf")  # bins only right after a hand token (below)
+            logits[self.vocab.scale] = -float("inf")
+            nxt = int(logits.argmax())
+            if nxt == end:
+                break
+            seq = [nxt]
+            if nxt in hand_ids:
+                hand = hand_ids[nxt]
+                h, cache = self.hidden(self.new_emb(torch.tensor([[nxt - V0]])), cache=cache)
+                bins = []
+                for _ in range(self.binner.dim(hand)):
+                    b = int(self.bin_logits(h[0, -1]).argmax())
+                    bins.append(b)
+                    h, cache = self.hidden(self.new_emb(torch.tensor([[b + bin0 - V0]])), cache=cache)
+                grasps.append((hand, self.binner.decode(hand, bins)))
+                out.append(("grasp", hand, grasps[-1][1]))
+                continue
+            out.append(("tok", nxt))
+            h, cache = self.hidden(self.embed(torch.tensor([seq]), tokens, s), cache=cache)
+        return self.fmt.render(out), grasps
 
     # --- saving ------------------------------------------------------------------------------------
     def trainable_state(self) -> dict[str, torch.Tensor]:

@@ -120,24 +120,39 @@ def probe(enc: PointEncoder, seed: int = 0, views: int = 2) -> dict:
     part_classes = sorted({p for _, names, _ in data["train"] for p in names})
     feats = {}
     for k, rows in data.items():
-        F, Y, T, P = [], [], [], []
+        per = []  # per object: (pooled features of each view, its category, canonical tokens, token part labels)
         for cat, names, pc in rows:
+            F, T, P = [], None, None
             for v in range(1 + views):
                 tok, lab = view_tokens(enc, pc.points, pc.parts, None if v == 0 else rng)
                 F.append(torch.cat([tok.max(0).values, tok.mean(0)]))
-                Y.append(classes.index(cat))
                 if v == 0:
-                    T.append(tok)
-                    P += [part_classes.index(names[i]) if names[i] in part_classes else -1 for i in lab]
-        feats[k] = (torch.stack(F), torch.tensor(Y), torch.cat(T), torch.tensor(P))
-    (f_tr, y_tr, t_tr, p_tr), (f_te, y_te, t_te, p_te) = feats["train"], feats["heldout"]
+                    T = tok
+                    P = torch.tensor([part_classes.index(names[i]) if names[i] in part_classes else -1 for i in lab])
+            per.append((torch.stack(F), classes.index(cat), T, P))
+        feats[k] = per
+
+    def stack(per):
+        return (torch.cat([f for f, *_ in per]), torch.tensor([c for f, c, *_ in per for _ in range(len(f))]),
+                torch.cat([t for *_, t, _ in per]), torch.cat([p for *_, p in per]))
+
+    f_te, y_te, t_te, p_te = stack(feats["heldout"])
     keep = p_te >= 0
-    return {"category_accuracy": linear_probe(f_tr, y_tr, f_te, y_te, len(classes)),
-            "category_chance": float(np.bincount(y_te.numpy()).max() / len(y_te)),
-            "part_accuracy": linear_probe(t_tr, p_tr, t_te[keep], p_te[keep], len(part_classes)),
-            "part_chance": float(np.bincount(p_te[keep].numpy()).max() / int(keep.sum())),
-            "n_categories": len(classes), "n_part_classes": len(part_classes), "views_per_object": 1 + views,
-            "n_train_objects": len(tr_ids), "n_heldout_objects": len(te_ids)}
+    res = {"category_chance": float(np.bincount(y_te.numpy()).max() / len(y_te)),
+           "part_chance": float(np.bincount(p_te[keep].numpy()).max() / int(keep.sum())),
+           "n_categories": len(classes), "n_part_classes": len(part_classes), "views_per_object": 1 + views,
+           "n_train_objects": len(tr_ids), "n_heldout_objects": len(te_ids)}
+    # all train objects, and a 1-shot fit (one train object per category): the library's 13 categories
+    # in canonical poses are easy, so the full fit saturates even on random features
+    first = {}
+    for i, (_, c, *_) in enumerate(feats["train"]):
+        first.setdefault(c, i)
+    for tag, per in (("", feats["train"]), ("_1shot", [feats["train"][i] for i in first.values()])):
+        f_tr, y_tr, t_tr, p_tr = stack(per)
+        ok = p_tr >= 0
+        res["category_accuracy" + tag] = linear_probe(f_tr, y_tr, f_te, y_te, len(classes))
+        res["part_accuracy" + tag] = linear_probe(t_tr[ok], p_tr[ok], t_te[keep], p_te[keep], len(part_classes))
+    return res
 
 
 def save_encoder(enc: PointEncoder, out: Path) -> None:
