@@ -1,219 +1,360 @@
-"""DexGraspNet-style grasp optimisation for dexterous hands (Allegro, Shadow), batched torch.
+"""DexGraspNet-style grasp optimisation for dexterous hands, batched torch (any `HandSpec`).
 
-Energy (per hand of the batch), with DexGraspNet's weights (Wang et al., ICRA 2023, arXiv:2210.02697; github.com/PKU-EPIC/DexGraspNet):
+Energy (per hand of the batch), with DexGraspNet's weights (Wang et al., ICRA 2023, arXiv:2210.02697;
+github.com/PKU-EPIC/DexGraspNet):
 
     E = E_fc + W_DIS * E_dis + W_PEN * E_pen + W_SPEN * E_spen + W_JOINTS * E_joints
 
 - E_fc: ||G c||^2 over the N_CONTACTS chosen contact points x_i with object normals c_i
   (G c = [sum c_i ; sum x_i x c_i]): force closure with frictionless normal forces.
 - E_dis: sum_i |SDF_obj(x_i)| of the chosen contact points.
-- E_pen: sum over object surface points of their depth inside the hand collision geometry (boxes
-  exact; capsules/spheres exact; convex meshes and cylinders approximated by a fitted capsule),
-  plus sum over hand surface points of their depth inside the object.
-- E_spen: sum over keypoint pairs on links of different fingers of max(0, SPEN_MARGIN - dist).
+- E_pen: sum over object surface points of their depth inside the hand's collision geoms (the
+  metrics' geoms, `mg_env.metrics.geometry.hand_geoms`, exact inside for every geom type: box,
+  sphere, capsule, cylinder, convex mesh by its hull planes), plus sum over hand surface points of
+  their depth inside the object. Only (point, geom) pairs within the geom's bounding sphere are
+  evaluated (found without gradient): the same value as the dense sum at a fraction of the cost.
+- E_spen: sum over keypoint pairs on links of different fingers of max(0, margin - dist), margin =
+  SPEN_MARGIN or 0.9 x the pair's distance in the open pose when that is smaller.
 - E_joints: hinge on the joint limits.
 
 SDF_obj: the metrics' signed distance (`mg_env.metrics.object_query`: open3d's exact distance,
-sign by a 3-ray vote) sampled once per object on a 64^3 grid around the
-object (bounding box + 4 cm), trilinear interpolation with torch grid_sample (differentiable;
-no CUDA-only SDF library needed); contact normals are the normalised SDF gradient.
+sign by a 3-ray vote) sampled once per object on a 64^3 grid around the object (bounding box +
+4 cm), trilinear interpolation with torch grid_sample (differentiable; no CUDA-only SDF library);
+contact normals are the normalised SDF gradient.
 
-Optimiser: RMSProp-like steps (per-dimension scale / sqrt(EMA of squared gradient)), step decayed
-x0.95 every 50 steps; each contact index resampled with p = SWITCH_P per step; Metropolis accept /
-reject with temperature T0 = 18 decayed x0.95 every 30 steps. Initialisation: hands on the object's
-convex hull inflated by INIT_DIST (uniform range), palm facing the object, jittered orientation
-(up to INIT_TILT rad) and joints. DexGraspNet runs 6000 steps on batches of ~500 on a GPU; the
-defaults here (batch 64, 300 steps) are sized for a 2-core CPU (about 10-30 s per batch); CUDA
-is used when present.
+Optimiser: RMSProp-like steps (per-dimension scale / sqrt(EMA of squared gradient)); each contact
+index resampled with p = switch_p per step; Metropolis accept / reject. DexGraspNet runs 6000
+steps, decaying the step x0.95 every 50 steps and the temperature (T0 = 18) x0.95 every 30 steps;
+in a few hundred steps that schedule never cools (T stays above 10), so with schedule="relative"
+(the default) step and temperature decay geometrically over the run to step_end / temp_end.
+Hands that pass the gates (E_fc, E_dis, penetration depth, E_spen) are frozen and leave the batch
+(early stopping): the remaining steps cost only what is still moving.
+
+Initialisation (init="parts", the default): each hand of the batch is given an object part (round
+robin over the parts a hand can hold), a surface point of that part and its outward normal, a
+jittered approach along the normal, random roll, the grasp centre a few mm outside; init_oversample
+poses are drawn per hand and the one with the least initial penetration is kept, so hands start on
+the side that has room (not inside a mug's body when aiming at its handle). init="hull" is the
+older start on the object's convex hull (kept to measure "before").
 """
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
-import trimesh
+from scipy.spatial.transform import Rotation as Rot
 
 from mg_env.hands import HandSpec, get_hand
 from mg_env.hands.fk import TorchHand, axis_angle_to_matrix
-from mg_env.hands.surface import geom_mesh
+from mg_env.hands.surface import hand_points
 from mg_env.metrics import object_query
+from mg_env.metrics.geometry import hand_geoms
 
 from .contacts import load_candidates
 
 W_DIS, W_PEN, W_SPEN, W_JOINTS = 100.0, 100.0, 10.0, 1.0
+W_ANCHOR = 100.0  # init="parts": keeps a hand's grasp centre near the part it was started on ...
+ANCHOR_RADIUS = 0.03  # m ... beyond this distance from its start point (a hinge, squared)
 SPEN_MARGIN = 0.018  # m between keypoints of different fingers (DexGraspNet: 0.02)
-GRID_RES = 64  # object SDF grid per axis
+GRID_RES = 64  # object SDF grid points per axis, at most ...
+GRID_SPACING = 0.003  # m ... and no finer than this (small objects get smaller, cheaper grids)
+GRID_MIN_RES = 32
 GRID_MARGIN = 0.04  # m around the object bounding box
+MIN_PART_EXTENT = 0.015  # m: a part smaller than this (a can's tab, a switch) is not a grasp target
 
 
 @dataclass
 class OptimConfig:
     batch: int = 64
-    steps: int = 300
+    steps: int = 200
     n_contacts: int = 4
-    step_pos: float = 0.004  # m per step (RMS-normalised), x0.95 every `step_decay_every`
+    step_pos: float = 0.004  # m per step (RMS-normalised)
     step_rot: float = 0.02  # rad per step
     step_joint: float = 0.03  # rad per step
-    step_decay: float = 0.95
+    schedule: str = "relative"  # "relative": decay over the run to *_end; "absolute": DexGraspNet's per-step decay
+    step_end: float = 0.1  # relative: final step size / initial
+    temp_end: float = 0.01  # relative: final temperature
+    step_decay: float = 0.95  # absolute: x0.95 every `step_decay_every` steps
     step_decay_every: int = 50
     ema: float = 0.98  # EMA of squared gradients
     temp0: float = 18.0
-    temp_decay: float = 0.95
+    temp_decay: float = 0.95  # absolute: x0.95 every `temp_decay_every` steps
     temp_decay_every: int = 30
-    switch_p: float = 0.5  # per contact, per step
-    init_dist: tuple[float, float] = (0.005, 0.03)  # m, grasp centre outside the convex hull
+    switch_p: float = 0.5  # per contact, per step (relative schedule: decays to switch_p_end)
+    switch_p_end: float = 0.05  # late steps mostly refine the chosen contacts onto the surface
+    init: str = "parts"  # "parts" (part- and room-aware) or "hull" (convex hull of the whole object)
+    init_oversample: int = 4  # parts: poses drawn per hand, the least penetrating kept
+    init_dist: tuple[float, float] = (0.005, 0.03)  # m, grasp centre outside the surface
     init_tilt: float = 0.3  # rad, jitter of the approach direction
     init_joint_jitter: float = 0.1  # rad (Gaussian)
-    init_close: tuple[float, float] = (0.2, 0.6)  # rad along the squeeze direction from the open pose
-    n_object_points: int = 1024  # object surface points for E_pen
-    n_hand_points: int = 512  # hand surface points checked against the object
+    n_object_points: int = 2048  # object surface points for E_pen (cheap with the sparse pair search)
+    surface: str = "hulls"  # object geometry: "hulls" (what physics simulates) or "mesh" (v0)
+    n_hand_points: int = 1024  # hand surface points checked against the object (512 missed 7 mm fingertip penetrations)
     weights: dict = field(default_factory=lambda: {"dis": W_DIS, "pen": W_PEN, "spen": W_SPEN, "joints": W_JOINTS})
-    # selection after optimisation (DexGraspNet: E_fc < 0.3, E_dis < 0.005, E_pen < 0.001); the
-    # physics filter has the final word, these only drop hopeless candidates before simulation
-    # With a few hundred steps E_fc / E_dis rarely reach DexGraspNet's thresholds, so by default
-    # only penetration and self-penetration gate; set max_fc / max_dis to gate on them too.
-    max_fc: float | None = None
-    max_dis: float | None = None  # m, sum over contacts
-    max_pen: float = 0.02  # sum of depths (m)
+    # Gates after optimisation (DexGraspNet: E_fc < 0.3, E_dis < 0.005 m, E_pen < 0.001). Here the
+    # penetration gate is the deepest point (max_pen_depth, m), the quantity the physics judge limits;
+    # None disables a gate. The physics filter has the final word; gates only order / drop candidates.
+    max_fc: float | None = 0.3
+    max_dis: float | None = 0.005  # m, sum over contacts
+    max_pen_depth: float = 0.003  # m
+    max_pen: float = 0.02  # sum of depths (m): candidates above it are never tested
     max_spen: float = 0.05
+    early_stop: bool = True  # freeze hands that pass every gate
 
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def legacy(cls, **kw) -> "OptimConfig":
+        """The settings of the first dataset build (v0): 64 x 300 steps, DexGraspNet's absolute
+        decay, convex-hull start, the mesh as object surface, 1024 object points, no gates but
+        penetration, no early stop."""
+        base = cls(batch=64, steps=300, schedule="absolute", init="hull", n_object_points=1024, n_hand_points=512, surface="mesh",
+                   max_fc=None, max_dis=None, max_pen_depth=np.inf, early_stop=False)
+        return replace(base, **kw)
 
-# Per-hand initial joint overrides: joint -> (low, high), sampled uniformly (thumb opposition).
-INIT_JOINTS = {
-    "allegro": {"joint_12.0": (0.9, 1.4), "joint_13.0": (0.2, 0.8)},
-    "shadow": {"robot0:THJ4": (0.6, 1.0), "robot0:THJ3": (0.6, 1.1)},
-}
 
-
-def _capsule_from_points(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    c = v.mean(0)
-    _, _, vt = np.linalg.svd(v - c, full_matrices=False)
-    ax = vt[0]
-    t = (v - c) @ ax
-    perp = np.linalg.norm((v - c) - np.outer(t, ax), axis=1)
-    r = float(np.percentile(perp, 90))
-    half = max(0.0, (t.max() - t.min()) / 2 - r)
-    mid = c + ax * (t.max() + t.min()) / 2
-    return mid - ax * half, mid + ax * half, r
+_TYPES = ("box", "sphere", "capsule", "cylinder", "mesh")
 
 
 class HandGeometry:
-    """Collision primitives of a hand for penetration depth: boxes and capsules, per link."""
+    """The hand's collision geoms (from `mg_env.metrics.geometry.hand_geoms`, the metrics' own
+    extraction) as torch tensors: signed distance of points in geom frames, penetration depth of
+    object points, and keypoints for self-penetration."""
 
     def __init__(self, spec: HandSpec, th: TorchHand):
         idx = {n: i for i, n in enumerate(th.link_names)}
-        boxes, caps = [], []
-        kps_link, kps = [], []
-        for name, link in spec.tree.links.items():
-            for g in link.geoms:
-                if g.type == "box":
-                    boxes.append((idx[name], np.linalg.inv(g.pose), g.size))
-                    ax = int(np.argmax(g.size))
-                    for s in (-0.6, 0.0, 0.6):
-                        p = np.zeros(3)
-                        p[ax] = s * g.size[ax]
-                        kps.append((g.pose @ np.r_[p, 1])[:3])
-                        kps_link.append(name)
-                else:
-                    if g.type in ("capsule", "sphere"):
-                        r = float(g.size[0])
-                        h = float(g.size[1]) if g.type == "capsule" else 0.0
-                        a = (g.pose @ np.array([0, 0, -h, 1]))[:3]
-                        b = (g.pose @ np.array([0, 0, h, 1]))[:3]
-                    else:  # mesh / cylinder: fitted capsule of its (convex) mesh
-                        a, b, r = _capsule_from_points(np.asarray(geom_mesh(g).vertices))
-                    caps.append((idx[name], a, b, r))
-                    for s in (0.0, 0.5, 1.0):
-                        kps.append(a + s * (b - a))
-                        kps_link.append(name)
+        geoms = hand_geoms(spec)
         kw = dict(device=th.device, dtype=th.dtype)
-        self.box_link = torch.tensor([b[0] for b in boxes], dtype=torch.long, device=th.device)
-        self.box_inv = torch.tensor(np.stack([b[1] for b in boxes]), **kw) if boxes else torch.zeros(0, 4, 4, **kw)
-        self.box_half = torch.tensor(np.stack([b[2] for b in boxes]), **kw) if boxes else torch.zeros(0, 3, **kw)
-        self.cap_link = torch.tensor([c[0] for c in caps], dtype=torch.long, device=th.device)
-        self.cap_a = torch.tensor(np.stack([c[1] for c in caps]), **kw) if caps else torch.zeros(0, 3, **kw)
-        self.cap_b = torch.tensor(np.stack([c[2] for c in caps]), **kw) if caps else torch.zeros(0, 3, **kw)
-        self.cap_r = torch.tensor([c[3] for c in caps], **kw)
-        # self-penetration keypoints: pairs on links of different fingers (palm excluded)
-        fingers = [spec.finger_of_link(l) for l in kps_link]
+        self.device, self.dtype = th.device, th.dtype
+        self.link = torch.tensor([idx[g.link] for g in geoms], dtype=torch.long, device=th.device)
+        self.pose = torch.tensor(np.stack([g.pose for g in geoms]), **kw)  # (G, 4, 4) in the link frame
+        self.type = torch.tensor([_TYPES.index(g.type) for g in geoms], dtype=torch.long, device=th.device)
+        size = np.zeros((len(geoms), 3))
+        for i, g in enumerate(geoms):
+            size[i, :len(g.size)] = g.size[:3]
+        self.size = torch.tensor(size, **kw)
+        self.radius = torch.tensor([g.radius for g in geoms], **kw)
+        self.mesh_planes = {i: torch.tensor(g.planes, **kw) for i, g in enumerate(geoms) if g.type == "mesh"}
+        # self-penetration keypoints: along each geom's main axis, pairs on links of different fingers
+        kps, kps_link = [], []
+        for g in geoms:
+            if g.type == "box":
+                ax = int(np.argmax(g.size))
+                loc = [np.eye(3)[ax] * s * g.size[ax] for s in (-0.6, 0.0, 0.6)]
+            elif g.type in ("capsule", "cylinder"):
+                loc = [np.array([0, 0, s * g.size[1]]) for s in (-1.0, 0.0, 1.0)]
+            elif g.type == "sphere":
+                loc = [np.zeros(3)]
+            else:  # convex mesh: along the longest axis of its bounds
+                c, half = g.box.mean(0), (g.box[1] - g.box[0]) / 2
+                ax = int(np.argmax(half))
+                loc = [c + np.eye(3)[ax] * s * half[ax] for s in (-0.6, 0.0, 0.6)]
+            for p in loc:
+                kps.append((g.pose @ np.r_[p, 1])[:3])
+                kps_link.append(g.link)
+        f = np.array([spec.finger_of_link(l) for l in kps_link])
+        real = np.isin(f, list(spec.fingers))
+        pair = (f[:, None] != f[None, :]) & real[:, None] & real[None, :]
         self.kp_link = torch.tensor([idx[l] for l in kps_link], dtype=torch.long, device=th.device)
         self.kp = torch.tensor(np.stack(kps), **kw)
-        f = np.array(fingers)
-        real = np.isin(f, [k for k in spec.fingers])
-        pair = (f[:, None] != f[None, :]) & real[:, None] & real[None, :]
         self.kp_pair = torch.tensor(np.triu(pair, 1), device=th.device)
 
-    def depth(self, poses: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """(B, P) deepest penetration of object points x (B, P, 3) into any hand geom (>= 0)."""
-        out = torch.zeros(x.shape[:2], dtype=x.dtype, device=x.device)
-        if len(self.box_link):
-            T = poses[:, self.box_link] @ torch.linalg.inv(self.box_inv)  # (B, G, 4, 4) geom in object
-            R, t = T[..., :3, :3], T[..., :3, 3]
-            local = torch.einsum("bgji,bgpj->bgpi", R, x[:, None] - t[:, :, None])  # R^T (x - t)
-            d = (self.box_half[None, :, None] - local.abs()).min(-1).values  # >0 inside
-            out = torch.maximum(out, d.clamp(min=0).max(1).values)
-        if len(self.cap_link):
-            T = poses[:, self.cap_link]
-            R, t = T[..., :3, :3], T[..., :3, 3]
-            a = torch.einsum("bgij,gj->bgi", R, self.cap_a) + t
-            b = torch.einsum("bgij,gj->bgi", R, self.cap_b) + t
-            ab = b - a
-            ap = x[:, None] - a[:, :, None]  # (B, G, P, 3)
-            s = ((ap * ab[:, :, None]).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)[..., None]).clamp(0, 1)
-            dist = (ap - s[..., None] * ab[:, :, None]).norm(dim=-1)
-            d = self.cap_r[None, :, None] - dist
-            out = torch.maximum(out, d.clamp(min=0).max(1).values)
+    def local_sd(self, gi: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(N,) signed distance of points x (N, 3), each in the frame of its geom gi (N,): exact
+        inside every type; outside exact for box/sphere/capsule/cylinder, a positive lower bound
+        for meshes (max over hull planes), as `mg_env.metrics.geometry.geom_signed_distance`."""
+        out = x.new_zeros(len(x))
+        t = self.type[gi]
+        s = self.size[gi]
+        m = t == 0
+        if m.any():
+            q = x[m].abs() - s[m]
+            out[m] = q.clamp(min=0).norm(dim=-1) + q.max(-1).values.clamp(max=0)
+        m = t == 1
+        if m.any():
+            out[m] = x[m].norm(dim=-1) - s[m, 0]
+        m = t == 2
+        if m.any():
+            xm, sm = x[m], s[m]
+            z = torch.maximum(torch.minimum(xm[:, 2], sm[:, 1]), -sm[:, 1])
+            out[m] = torch.cat([xm[:, :2], (xm[:, 2] - z)[:, None]], -1).norm(dim=-1) - sm[:, 0]
+        m = t == 3
+        if m.any():
+            xm, sm = x[m], s[m]
+            d = torch.stack([xm[:, :2].norm(dim=-1) - sm[:, 0], xm[:, 2].abs() - sm[:, 1]], -1)
+            out[m] = d.max(-1).values.clamp(max=0) + d.clamp(min=0).norm(dim=-1)
+        for j, pl in self.mesh_planes.items():
+            m = gi == j
+            if m.any():
+                out[m] = (x[m] @ pl[:, :3].T - pl[:, 3]).max(-1).values
         return out
+
+    def penetration(self, poses: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Object points x (P, 3) against the hand posed by link poses (B, L, 4, 4): (sum of depths
+        over (point, geom) pairs, deepest point) per hand, both (B,) and >= 0."""
+        B, G = poses.shape[0], len(self.link)
+        T = poses[:, self.link] @ self.pose  # (B, G, 4, 4) geoms in the object frame
+        R, t = T[..., :3, :3].reshape(-1, 3, 3), T[..., :3, 3].reshape(-1, 3)
+        with torch.no_grad():  # candidate pairs: points inside the geom's bounding sphere
+            near = torch.cdist(t, x) < self.radius.repeat(B)[:, None]
+            bg, p = near.nonzero(as_tuple=True)
+        total = poses.new_zeros(B)
+        if len(bg) == 0:
+            return total + 0.0 * poses.sum((1, 2, 3)), total.detach()
+        local = ((x[p] - t[bg])[:, None, :] @ R[bg])[:, 0]  # R^T (x - t)
+        depth = (-self.local_sd(bg % G, local)).clamp(min=0)
+        b = bg // G
+        deepest = poses.new_zeros(B).scatter_reduce(0, b, depth.detach(), "amax")
+        return total.index_add(0, b, depth), deepest
 
     def keypoints(self, poses: torch.Tensor) -> torch.Tensor:
         T = poses[:, self.kp_link]
         return torch.einsum("bkij,kj->bki", T[..., :3, :3], self.kp) + T[..., :3, 3]
 
 
+class CollisionShape:
+    """The object as the physics judge sees it: the union of its convex collision hulls
+    (`Asset.collision_hulls`, CoACD pieces for library objects). They differ from the mesh where
+    it is concave: measured, the hulls of frying_pan_000 hold 9.6x the mesh volume and those of
+    bowl_000 2x, and 17-38 % of the surface of mug_000 / kettle_000 / bowl_000 lies more than 3 mm
+    inside a hull. A grasp shaped on the mesh there starts inside the hulls and the judge's
+    initial-penetration check rejects it, so synthesis shapes grasps on this surface.
+
+    signed_distance: open3d's exact distance to the hull triangles, negative inside any hull
+    (the hull planes decide, exactly).
+    """
+
+    def __init__(self, asset):
+        import open3d as o3d
+        import trimesh
+
+        self._o3c = o3d.core
+        hulls = [trimesh.Trimesh(np.asarray(h, dtype=np.float64)).convex_hull for h in asset.collision_hulls]
+        self.hulls = hulls
+        n = [np.asarray(h.face_normals) for h in hulls]
+        self.normals = np.concatenate(n)
+        self.offsets = np.concatenate([np.einsum("ij,ij->i", ni, h.vertices[h.faces[:, 0]]) for ni, h in zip(n, hulls)])
+        self.starts = np.cumsum([0] + [len(ni) for ni in n])[:-1]
+        v = np.concatenate([h.vertices for h in hulls]).astype(np.float32)
+        f = np.concatenate([h.faces + o for h, o in zip(hulls, np.cumsum([0] + [len(h.vertices) for h in hulls])[:-1])])
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f.astype(np.uint32)))
+
+    def inside(self, pts: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(pts), dtype=bool)
+        ends = np.r_[self.starts[1:], len(self.offsets)]
+        for h, a, b in zip(self.hulls, self.starts, ends):
+            lo, hi = h.bounds
+            m = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), 1) & ~out)  # only points in its box
+            if len(m):
+                out[m] = (pts[m] @ self.normals[a:b].T - self.offsets[a:b]).max(1) < 0
+        return out
+
+    def signed_distance(self, pts: np.ndarray) -> np.ndarray:
+        if len(pts) == 0:
+            return np.zeros(0)
+        p = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 3)
+        dist = self.scene.compute_distance(self._o3c.Tensor(p)).numpy().astype(np.float64)
+        return np.where(self.inside(p.astype(np.float64)), -dist, dist)
+
+    def surface_points(self, n: int, seed: int = 0) -> np.ndarray:
+        """About n points on the boundary of the union (hull surface not inside another hull)."""
+        import trimesh
+
+        rng = np.random.default_rng(seed)
+        area = np.array([h.area for h in self.hulls])
+        pts = []
+        for h, a in zip(self.hulls, area):
+            m = max(8, int(round(2 * n * a / area.sum())))
+            pts.append(trimesh.sample.sample_surface(h, m, seed=int(rng.integers(2**31)))[0])
+        pts = np.concatenate(pts)
+        pts = pts[self.signed_distance(pts) > -1e-4]
+        return pts[rng.permutation(len(pts))[:n]]
+
+
+def collision_shape(asset) -> CollisionShape:
+    """The cached `CollisionShape` of `asset` (stored on the asset object itself)."""
+    c = asset.__dict__.get("_mg_collision_shape")
+    if c is None:
+        c = asset.__dict__["_mg_collision_shape"] = CollisionShape(asset)
+    return c
+
+
 class ObjectField:
     """Object SDF (outside > 0) and outward normals on a regular grid, trilinearly interpolated.
 
-    The grid (GRID_RES^3 over the bounding box + GRID_MARGIN) is filled once per object with
-    the metrics' signed distance (open3d's exact distance, sign by a 3-ray vote; needs a watertight
-    mesh); normals are the normalised grid
-    gradient. Outside the grid the distance to the grid box is added. Differentiable in x.
+    The grid (res^3 over the bounding box + GRID_MARGIN, res: GRID_SPACING apart, GRID_MIN_RES to
+    GRID_RES points per axis) is filled once per object with the
+    exact signed distance of the surface the physics judge uses (surface="hulls": `CollisionShape`)
+    or of the mesh (surface="mesh": the metrics' signed distance, open3d's exact distance, sign by
+    a 3-ray vote); normals are the normalised grid gradient. Outside the grid the distance to the
+    grid box is added. Differentiable in x. `pen_points` lie on the same surface.
     """
 
-    def __init__(self, asset, n_pen: int, device, dtype, seed: int = 0, res: int = 0):
-        res = res or GRID_RES
-        mesh = asset.mesh
-        lo = mesh.bounds[0] - GRID_MARGIN
-        hi = mesh.bounds[1] + GRID_MARGIN
+    def __init__(self, asset, n_pen: int, device, dtype, seed: int = 0, res: int = 0, surface: str = "hulls"):
+        if surface not in ("hulls", "mesh"):
+            raise ValueError(f"ObjectField surface must be 'hulls' or 'mesh', got {surface!r}")
+        shape = collision_shape(asset) if surface == "hulls" else object_query(asset)
+        self.shape = shape
+        bounds = (np.concatenate([h.vertices for h in shape.hulls]) if surface == "hulls" else asset.mesh.vertices)
+        lo = bounds.min(0) - GRID_MARGIN
+        hi = bounds.max(0) + GRID_MARGIN
+        res = res or int(np.clip(np.ceil((hi - lo).max() / GRID_SPACING) + 1, GRID_MIN_RES, GRID_RES))
         axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
         Z, Y, X = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
         q = np.stack([X, Y, Z], -1).reshape(-1, 3).astype(np.float32)
-        sdf = object_query(asset).signed_distance(q).reshape(res, res, res)
+        sdf = shape.signed_distance(q).reshape(res, res, res)
+        self.sdf_grid = sdf  # numpy (z, y, x), for numpy users (the gripper sampler)
+        self.axes = axes
         gz, gy, gx = np.gradient(sdf, axes[2], axes[1], axes[0])
         nrm = np.stack([gx, gy, gz], 0)
         nrm /= np.linalg.norm(nrm, axis=0, keepdims=True) + 1e-9
         vol = np.concatenate([sdf[None], nrm], 0)[None]  # (1, 4, D=z, H=y, W=x)
         self.vol = torch.tensor(vol, device=device, dtype=dtype)
+        self.vol_sdf = self.vol[:, :1].contiguous()  # distance only: 4x cheaper where normals are not needed
         self.lo = torch.tensor(lo, device=device, dtype=dtype)
         self.hi = torch.tensor(hi, device=device, dtype=dtype)
-        pc = asset.point_cloud(max(n_pen, 256), seed=seed)
-        self.pen_points = torch.tensor(pc.points[:n_pen], device=device, dtype=dtype)
+        if surface == "hulls":  # hull corners poke deepest into a hand: every vertex, then samples
+            verts = np.unique(np.concatenate([h.vertices for h in shape.hulls]), axis=0)
+            verts = verts[shape.signed_distance(verts) > -1e-4]  # on the union's boundary
+            pen = np.concatenate([verts, shape.surface_points(max(0, n_pen - len(verts)), seed=seed)])
+        else:
+            pen = asset.point_cloud(max(n_pen, 256), seed=seed).points[:n_pen]
+        self.pen_points = torch.tensor(np.asarray(pen), device=device, dtype=dtype)
 
-    def sdf(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, K, 3) -> (signed distance (B, K), outward unit normal (B, K, 3))."""
+    def _sample(self, vol: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         xc = torch.minimum(torch.maximum(x, self.lo), self.hi)
         outside = (x - xc).norm(dim=-1)
         u = 2 * (xc - self.lo) / (self.hi - self.lo) - 1
         B, K = x.shape[:2]
-        out = torch.nn.functional.grid_sample(self.vol.expand(B, -1, -1, -1, -1), u.reshape(B, K, 1, 1, 3),
-                                              mode="bilinear", align_corners=True)[..., 0, 0]  # (B, 4, K)
+        out = torch.nn.functional.grid_sample(vol.expand(B, -1, -1, -1, -1), u.reshape(B, K, 1, 1, 3),
+                                              mode="bilinear", align_corners=True)[..., 0, 0]  # (B, C, K)
+        return torch.cat([out[:, :1] + outside[:, None], out[:, 1:]], 1)
+
+    def distance(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, K, 3) -> signed distance (B, K)."""
+        return self._sample(self.vol_sdf, x)[:, 0]
+
+    def sdf(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, K, 3) -> (signed distance (B, K), outward unit normal (B, K, 3))."""
+        out = self._sample(self.vol, x)
         n = out[:, 1:].transpose(1, 2)
         n = n / (n.norm(dim=-1, keepdim=True) + 1e-9)
-        return out[:, 0] + outside, n
+        return out[:, 0], n
+
+
+def graspable_parts(asset, min_extent: float = MIN_PART_EXTENT) -> list[int]:
+    """Parts whose surface spans at least `min_extent` (every part when none does)."""
+    mesh = asset.mesh
+    out = []
+    for k in range(len(asset.part_names)):
+        f = np.flatnonzero(asset.face_parts == k)
+        if len(f) and np.ptp(mesh.vertices[mesh.faces[f].ravel()], axis=0).max() >= min_extent:
+            out.append(k)
+    return out or list(range(len(asset.part_names)))
 
 
 class DexOptimizer:
@@ -233,20 +374,29 @@ class DexOptimizer:
         self.lo = torch.tensor(lim[:, 0], **kw)
         self.hi = torch.tensor(lim[:, 1], **kw)
         n_hp = self.th.n_points
-        self.hand_sel = torch.as_tensor(np.random.default_rng(0).choice(n_hp, min(self.cfg.n_hand_points, n_hp), replace=False),
-                                        device=self.device)
+        sel = np.random.default_rng(0).choice(n_hp, min(self.cfg.n_hand_points, n_hp), replace=False)
+        hp = hand_points(self.spec)
+        self.hp_link = torch.tensor([idx[hp.link_names[k]] for k in hp.link_index[sel]], dtype=torch.long, device=self.device)
+        self.hp_local = torch.tensor(hp.points[sel], **kw)
         # grasp centre in the wrist frame: centroid of the finger candidates at a half-closed pose
         q = torch.tensor(self.spec.closed_pose(np.asarray(self.spec.open_pose), 0.4), **kw)
         g0 = torch.cat([torch.zeros(6, **kw), q])[None]
         P = self.th.link_poses(g0)
         pts = self._contact_points(P, torch.arange(len(self.cand_link), device=self.device)[None])
         self.centre = pts[0].mean(0).detach().cpu().numpy()
+        self.centre_t = torch.tensor(self.centre, **kw)
+        # self-penetration margin per keypoint pair: SPEN_MARGIN, or less for pairs that are closer
+        # already in the open pose (neighbouring knuckles of a compact hand such as the Ability)
+        with torch.no_grad():
+            g_open = torch.cat([torch.zeros(6, **kw), torch.tensor(self.spec.open_pose, **kw)])[None]
+            kp = self.geom.keypoints(self.th.link_poses(g_open))[0]
+            self.spen_margin = torch.clamp(0.9 * torch.cdist(kp, kp), max=SPEN_MARGIN) * self.geom.kp_pair
 
     def object_field(self, asset) -> ObjectField:
         key = asset.object_id
         cache = self.__dict__.setdefault("_fields", {})
         if key not in cache:
-            cache[key] = ObjectField(asset, self.cfg.n_object_points, self.device, self.dtype)
+            cache[key] = ObjectField(asset, self.cfg.n_object_points, self.device, self.dtype, surface=self.cfg.surface)
         return cache[key]
 
     # --- geometry ------------------------------------------------------------------------------
@@ -254,7 +404,15 @@ class DexOptimizer:
         T = poses[:, self.cand_link][torch.arange(poses.shape[0], device=self.device)[:, None], cidx]  # (B, K, 4, 4)
         return (T[..., :3, :3] @ self.cand_p[cidx][..., None])[..., 0] + T[..., :3, 3]
 
-    def energy(self, g: torch.Tensor, cidx: torch.Tensor, obj: ObjectField) -> dict[str, torch.Tensor]:
+    def _hand_points(self, poses: torch.Tensor) -> torch.Tensor:
+        """(B, n_hand_points, 3) the selected hand surface points (only those are posed)."""
+        T = poses[:, self.hp_link]
+        return (T[..., :3, :3] @ self.hp_local[None, :, :, None])[..., 0] + T[..., :3, 3]
+
+    def energy(self, g: torch.Tensor, cidx: torch.Tensor, obj: ObjectField,
+               anchor: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Energy terms per hand (B,); "pen_depth" (deepest penetration, m) is for gating only.
+        `anchor` (B, 3): start points on the target parts (the anchor term, init="parts")."""
         w = self.cfg.weights
         P = self.th.link_poses(g)
         x = self._contact_points(P, cidx)
@@ -264,107 +422,171 @@ class DexOptimizer:
         force = c.sum(1)
         torque = torch.cross(x, c, dim=-1).sum(1)
         e_fc = (force ** 2).sum(-1) + (torque ** 2).sum(-1)
-        B = g.shape[0]
-        op = obj.pen_points[None].expand(B, -1, -1)
-        e_pen = self.geom.depth(P, op).sum(-1)
-        hp = self.th.surface_points(g, P)[:, self.hand_sel]
-        hd, _ = obj.sdf(hp)
-        e_pen = e_pen + (-hd).clamp(min=0).sum(-1)
+        e_pen, deepest = self.geom.penetration(P, obj.pen_points)
+        hd = obj.distance(self._hand_points(P))
+        inside = (-hd).clamp(min=0)
+        e_pen = e_pen + inside.sum(-1)
         kp = self.geom.keypoints(P)
         dd = torch.cdist(kp, kp)
-        e_spen = ((SPEN_MARGIN - dd).clamp(min=0) * self.geom.kp_pair).sum((-1, -2))
+        e_spen = ((self.spen_margin - dd).clamp(min=0) * self.geom.kp_pair).sum((-1, -2))
         q = g[:, 6:]
         e_j = ((q - self.hi).clamp(min=0) + (self.lo - q).clamp(min=0)).sum(-1)
         total = e_fc + w["dis"] * e_dis + w["pen"] * e_pen + w["spen"] * e_spen + w["joints"] * e_j
-        return {"total": total, "fc": e_fc, "dis": e_dis, "pen": e_pen, "spen": e_spen, "joints": e_j}
+        e_anchor = torch.zeros_like(total)
+        if anchor is not None:
+            centre = (P[:, self.th._root, :3, :3] @ self.centre_t) + P[:, self.th._root, :3, 3]
+            e_anchor = ((centre - anchor).norm(dim=-1) - ANCHOR_RADIUS).clamp(min=0) ** 2
+            total = total + W_ANCHOR * e_anchor
+        return {"total": total, "fc": e_fc, "anchor": e_anchor, "dis": e_dis, "pen": e_pen, "spen": e_spen, "joints": e_j,
+                "pen_depth": torch.maximum(deepest, inside.detach().max(-1).values)}
+
+    def passes(self, E: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B,) bool: the gates of the config (see OptimConfig)."""
+        cfg = self.cfg
+        ok = (E["pen"] < cfg.max_pen) & (E["spen"] < cfg.max_spen) & (E["pen_depth"] < cfg.max_pen_depth)
+        if cfg.max_fc is not None:
+            ok &= E["fc"] < cfg.max_fc
+        if cfg.max_dis is not None:
+            ok &= E["dis"] < cfg.max_dis
+        return ok
 
     # --- initialisation --------------------------------------------------------------------------
-    def initial(self, asset, rng: np.random.Generator) -> torch.Tensor:
+    def _pose(self, p: np.ndarray, nrm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A grasp vector: grasp centre outside p along the (jittered) normal, palm facing it."""
         cfg, spec = self.cfg, self.spec
-        hull = asset.mesh.convex_hull
-        pts, faces = trimesh.sample.sample_surface(hull, cfg.batch, seed=int(rng.integers(2**31)))
-        normals = hull.face_normals[faces]
-        approach = np.asarray(spec.approach, dtype=np.float64)
-        out = []
-        lo, hi = spec.joint_limits[:, 0], spec.joint_limits[:, 1]
-        for p, nrm in zip(pts, normals):
-            # tilt the inward direction, then align the approach axis with it and roll randomly
-            tilt = rng.normal(size=3)
-            tilt -= tilt @ nrm * nrm
-            tilt = tilt / (np.linalg.norm(tilt) + 1e-12) * rng.uniform(0, cfg.init_tilt)
-            from scipy.spatial.transform import Rotation as Rot
-            inward = Rot.from_rotvec(tilt).apply(-nrm)
-            R_align = _align(approach, inward)
-            R = Rot.from_rotvec(inward * rng.uniform(-np.pi, np.pi)).as_matrix() @ R_align
-            dist = rng.uniform(*cfg.init_dist)
-            t = p + nrm * dist - R @ self.centre
-            q = np.asarray(spec.open_pose) + rng.uniform(*cfg.init_close) * np.asarray(spec.squeeze)
-            q = q + rng.normal(0, cfg.init_joint_jitter, size=len(q))
-            for jn, (a, b) in INIT_JOINTS.get(spec.name, {}).items():
-                q[spec.joint_names.index(jn)] = rng.uniform(a, b)
-            q = np.clip(q, lo, hi)
-            out.append(np.concatenate([t, Rot.from_matrix(R).as_rotvec(), q]))
-        return torch.tensor(np.stack(out), device=self.device, dtype=self.dtype)
+        tilt = rng.normal(size=3)
+        tilt -= tilt @ nrm * nrm
+        tilt = tilt / (np.linalg.norm(tilt) + 1e-12) * rng.uniform(0, cfg.init_tilt)
+        inward = Rot.from_rotvec(tilt).apply(-nrm)
+        R_align = _align(np.asarray(spec.approach, dtype=np.float64), inward)
+        R = Rot.from_rotvec(inward * rng.uniform(-np.pi, np.pi)).as_matrix() @ R_align
+        t = p + nrm * rng.uniform(*cfg.init_dist) - R @ self.centre
+        hints = spec.synthesis
+        q = np.asarray(spec.open_pose) + rng.uniform(*hints.init_close) * np.asarray(spec.squeeze)
+        q = q + rng.normal(0, cfg.init_joint_jitter, size=len(q))
+        for jn, (a, b) in hints.init_joints.items():
+            q[spec.joint_names.index(jn)] = rng.uniform(a, b)
+        q = np.clip(q, spec.joint_limits[:, 0], spec.joint_limits[:, 1])
+        return np.concatenate([t, Rot.from_matrix(R).as_rotvec(), q])
+
+    def initial(self, asset, rng: np.random.Generator, obj: ObjectField | None = None,
+                parts: list[int] | None = None) -> torch.Tensor:
+        """(batch, grasp_dim) start poses (see the module docstring); `self.last_parts` holds the
+        target part of each hand (-1 for init="hull"). `parts`: the parts to aim at (default: every
+        part `graspable_parts` lists)."""
+        cfg = self.cfg
+        if cfg.init == "hull":
+            import trimesh
+
+            hull = asset.mesh.convex_hull
+            pts, faces = trimesh.sample.sample_surface(hull, cfg.batch, seed=int(rng.integers(2**31)))
+            out = [self._pose(p, n, rng) for p, n in zip(pts, hull.face_normals[faces])]
+            self.last_parts = np.full(cfg.batch, -1)
+            self.last_anchor = None
+            return torch.tensor(np.stack(out), device=self.device, dtype=self.dtype)
+        if cfg.init != "parts":
+            raise ValueError(f"OptimConfig.init must be 'parts' or 'hull', got {cfg.init!r}")
+        obj = obj or self.object_field(asset)
+        pc = asset.point_cloud(4096, seed=1)
+        parts = list(parts) if parts else graspable_parts(asset)
+        target = np.array([parts[i % len(parts)] for i in range(cfg.batch)])
+        k = max(1, cfg.init_oversample)
+        cand, starts = [], []
+        for part in np.repeat(target, k):
+            pool = np.flatnonzero(pc.parts == part)
+            i = rng.choice(pool)
+            starts.append(pc.points[i])
+            cand.append(self._pose(pc.points[i].astype(np.float64), pc.normals[i].astype(np.float64), rng))
+        g = torch.tensor(np.stack(cand), device=self.device, dtype=self.dtype)
+        with torch.no_grad():  # room: the least penetrating of the k draws per hand
+            P = self.th.link_poses(g)
+            pen, _ = self.geom.penetration(P, obj.pen_points)
+            hd = obj.distance(self._hand_points(P))
+            pen = (pen + (-hd).clamp(min=0).sum(-1)).reshape(cfg.batch, k)
+        best = pen.argmin(1) + torch.arange(cfg.batch, device=self.device) * k
+        self.last_parts = target
+        self.last_anchor = torch.tensor(np.asarray(starts), device=self.device, dtype=self.dtype)[best]
+        return g[best]
 
     # --- the loop ------------------------------------------------------------------------------
-    def run(self, asset, seed: int = 0, steps: int | None = None, log_every: int = 0) -> dict:
+    def _schedule(self, it: int, steps: int) -> tuple[float, float, float]:
+        """(step multiplier, temperature, contact switch probability) at step `it`."""
+        cfg = self.cfg
+        if cfg.schedule == "absolute":
+            return (cfg.step_decay ** (it // cfg.step_decay_every), cfg.temp0 * cfg.temp_decay ** (it // cfg.temp_decay_every),
+                    cfg.switch_p)
+        f = it / max(1, steps - 1)
+        return cfg.step_end ** f, cfg.temp0 * (cfg.temp_end / cfg.temp0) ** f, cfg.switch_p * (cfg.switch_p_end / cfg.switch_p) ** f
+
+    def run(self, asset, seed: int = 0, steps: int | None = None, log_every: int = 0,
+            parts: list[int] | None = None) -> dict:
+        """Optimise one batch on `asset` (init="parts": aimed at `parts`, default all graspable)."""
         cfg = self.cfg
         steps = cfg.steps if steps is None else steps
         rng = np.random.default_rng(seed)
         gen = torch.Generator(device="cpu").manual_seed(int(rng.integers(2**31)))
         obj = self.object_field(asset)
         t0 = time.perf_counter()
-        g = self.initial(asset, rng)
+        g = self.initial(asset, rng, obj, parts)
+        anchor = self.last_anchor
         B, C = g.shape[0], len(self.cand_link)
         cidx = torch.randint(0, C, (B, cfg.n_contacts), generator=gen).to(self.device)
         scale = torch.tensor([cfg.step_pos] * 3 + [cfg.step_rot] * 3 + [cfg.step_joint] * self.spec.n_joints,
                              device=self.device, dtype=self.dtype)
         ema = torch.zeros_like(g)
 
-        def eval_(gg, cc):
+        def eval_(gg, cc, rows=None):
             gg = gg.detach().requires_grad_(True)
-            e = self.energy(gg, cc, obj)
+            e = self.energy(gg, cc, obj, None if anchor is None or rows is None else anchor[rows])
             grad, = torch.autograd.grad(e["total"].sum(), gg)
             return gg.detach(), {k: v.detach() for k, v in e.items()}, grad
 
-        g, E, grad = eval_(g, cidx)
+        g, E, grad = eval_(g, cidx, torch.arange(B, device=self.device))
         E0 = E["total"].clone()
         history = []
-        n_eval = 1
+        n_eval = B
+        active = torch.ones(B, dtype=torch.bool, device=self.device)
+        done_at = np.full(B, steps)
         for it in range(steps):
-            step_mult = cfg.step_decay ** (it // cfg.step_decay_every)
-            temp = cfg.temp0 * cfg.temp_decay ** (it // cfg.temp_decay_every)
-            ema = cfg.ema * ema + (1 - cfg.ema) * grad ** 2
-            g_new = g - step_mult * scale * grad / (ema.sqrt() + 1e-6)
-            switch = torch.rand(B, cfg.n_contacts, generator=gen).to(self.device) < cfg.switch_p
-            c_new = torch.where(switch, torch.randint(0, C, (B, cfg.n_contacts), generator=gen).to(self.device), cidx)
-            g_new, E_new, grad_new = eval_(g_new, c_new)
-            n_eval += 1
-            dE = (E["total"] - E_new["total"]).clamp(max=0)
-            accept = torch.rand(B, generator=gen).to(self.device) < torch.exp(dE / temp)
-            g = torch.where(accept[:, None], g_new, g)
-            cidx = torch.where(accept[:, None], c_new, cidx)
-            grad = torch.where(accept[:, None], grad_new, grad)
-            E = {k: torch.where(accept, E_new[k], E[k]) for k in E}
+            if cfg.early_stop:
+                active &= ~self.passes(E)
+                done_at[(~active).cpu().numpy() & (done_at == steps)] = it
+                if not bool(active.any()):
+                    break
+            a = active.nonzero(as_tuple=True)[0]
+            step_mult, temp, switch_p = self._schedule(it, steps)
+            ga, ca, Ea = g[a], cidx[a], {k: v[a] for k, v in E.items()}
+            ema[a] = cfg.ema * ema[a] + (1 - cfg.ema) * grad[a] ** 2
+            g_new = ga - step_mult * scale * grad[a] / (ema[a].sqrt() + 1e-6)
+            n = len(a)
+            switch = torch.rand(n, cfg.n_contacts, generator=gen).to(self.device) < switch_p
+            c_new = torch.where(switch, torch.randint(0, C, (n, cfg.n_contacts), generator=gen).to(self.device), ca)
+            g_new, E_new, grad_new = eval_(g_new, c_new, a)
+            n_eval += n
+            dE = (Ea["total"] - E_new["total"]).clamp(max=0)
+            accept = torch.rand(n, generator=gen).to(self.device) < torch.exp(dE / temp)
+            g[a] = torch.where(accept[:, None], g_new, ga)
+            cidx[a] = torch.where(accept[:, None], c_new, ca)
+            grad[a] = torch.where(accept[:, None], grad_new, grad[a])
+            for k in E:
+                E[k][a] = torch.where(accept, E_new[k], Ea[k])
             if log_every and (it % log_every == 0 or it == steps - 1):
                 history.append({"step": it, "mean_total": float(E["total"].mean()), "min_total": float(E["total"].min()),
-                                "accept": float(accept.float().mean())})
+                                "accept": float(accept.float().mean()), "active": n})
         # joints inside limits, rotation vectors with angle <= pi
         g = g.clone()
         g[:, 6:] = torch.maximum(torch.minimum(g[:, 6:], self.hi), self.lo)
         R = axis_angle_to_matrix(g[:, 3:6]).detach().cpu().double().numpy()
-        from scipy.spatial.transform import Rotation as Rot
         g[:, 3:6] = torch.tensor(Rot.from_matrix(R).as_rotvec(), dtype=self.dtype, device=self.device)
         wall = time.perf_counter() - t0
+        gates = self.passes(E).cpu().numpy()
+        with torch.no_grad():
+            xc = self._contact_points(self.th.link_poses(g), cidx).cpu().numpy().astype(np.float64)
         Enp = {k: v.cpu().numpy().astype(np.float64) for k, v in E.items()}
-        ok = (Enp["pen"] < cfg.max_pen) & (Enp["spen"] < cfg.max_spen)
-        if cfg.max_fc is not None:
-            ok &= Enp["fc"] < cfg.max_fc
-        if cfg.max_dis is not None:
-            ok &= Enp["dis"] < cfg.max_dis
+        ok = (Enp["pen"] < cfg.max_pen) & (Enp["spen"] < cfg.max_spen) & (Enp["pen_depth"] < cfg.max_pen_depth)
         return {"grasps": g.cpu().numpy().astype(np.float64), "energy": Enp, "energy_init": E0.cpu().numpy(),
-                "contacts": cidx.cpu().numpy(), "selected": ok, "wall_time": wall, "n_energy_evals": n_eval * B,
-                "history": history}
+                "contacts": cidx.cpu().numpy(), "contact_points": xc, "selected": ok, "gates": gates, "parts": self.last_parts,
+                "converged_at": done_at, "wall_time": wall, "n_energy_evals": n_eval, "history": history}
 
 
 def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Allegro Hand (right), from the URDF that ships in the mani-skill wheel."""
 from .kinematics import load_urdf
-from .spec import DriveGains, HandSpec, package_dir
+from .spec import DriveGains, HandSpec, SynthesisHints, package_dir
 
 _URDF = "assets/robots/allegro/allegro_hand_right.urdf"
 _J = [f"joint_{i}.0" for i in range(16)]
@@ -23,4 +23,6 @@ ALLEGRO = HandSpec(
     palm_links=("base_link",),
     approach=(1.0, 0.0, 0.0),  # the palm faces +x of base_link; fingers point along +z
     drive=DriveGains(stiffness=300.0, damping=10.0, force_limit=10.0),  # URDF effort limit 10
+    # thumb turned into opposition (joint_12) and abducted (joint_13) at initialisation
+    synthesis=SynthesisHints("dexopt", init_joints={"joint_12.0": (0.9, 1.4), "joint_13.0": (0.2, 0.8)}),
 )

@@ -5,7 +5,7 @@ env. The grasp holds one value, the opening width (m, 0 = closed, 0.08 = open); 
 is driven to width / 2 (the URDF's mimic joint, made explicit).
 """
 from .kinematics import load_urdf
-from .spec import DriveGains, HandSpec, package_dir
+from .spec import DriveGains, HandSpec, SynthesisHints, package_dir
 
 _URDF = "assets/robots/panda/panda_v2_gripper.urdf"
 
@@ -25,4 +25,5 @@ PANDA = HandSpec(
     # Franka Hand: 70 N continuous grip force per the datasheet; 35 N per finger.
     drive=DriveGains(stiffness=2000.0, damping=100.0, force_limit=35.0),
     joint_labels=("gripper width (m)",),
+    synthesis=SynthesisHints("antipodal"),
 )

@@ -12,7 +12,7 @@
 - Collision geometry: the MJCF's capsules and boxes (its meshes are visual only).
 """
 from .kinematics import load_mjcf
-from .spec import DriveGains, HandSpec, package_dir
+from .spec import DriveGains, HandSpec, SynthesisHints, package_dir
 
 
 def _load():
@@ -50,5 +50,7 @@ SHADOW = HandSpec(
     palm_links=_links("", "wrist palm"),
     approach=(0.0, -1.0, 0.0),  # the palm faces -y of robot0:wrist; fingers point along +z
     drive=DriveGains(stiffness=300.0, damping=10.0, force_limit=10.0),
+    # thumb rotated (THJ4) and raised (THJ3) into opposition at initialisation
+    synthesis=SynthesisHints("dexopt", init_joints={"robot0:THJ4": (0.6, 1.0), "robot0:THJ3": (0.6, 1.1)}),
     notes=__doc__,
 )

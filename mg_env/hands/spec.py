@@ -36,6 +36,24 @@ class DriveGains:
     force_limit: float
 
 
+@dataclass(frozen=True)
+class SynthesisHints:
+    """How the dataset tools synthesise grasps for a hand: declared here, so a new hand needs no
+    synthesis code (`dataset_tools.synth.generate` reads only this).
+
+    generator: "dexopt" (DexGraspNet-style energy optimisation, any multi-finger hand) or
+    "antipodal" (parallel-jaw sampling: a hand with one width joint and two fingers); "" picks
+    "antipodal" for two-finger hands and "dexopt" otherwise.
+    init_joints: grasp joint -> (low, high) rad sampled uniformly at initialisation, overriding the
+    open pose + squeeze (e.g. a thumb turned into opposition, which `squeeze` does not do).
+    init_close: rad along `squeeze` from the open pose at initialisation (uniform range).
+    """
+
+    generator: str = ""
+    init_joints: dict[str, tuple[float, float]] = field(default_factory=dict)
+    init_close: tuple[float, float] = (0.2, 0.6)
+
+
 @dataclass(frozen=True, eq=False)
 class HandSpec:
     name: str  # short id used in env ids and grasp vectors: "allegro"
@@ -54,6 +72,7 @@ class HandSpec:
     # Limits of grasp joints that are not tree joints (e.g. the Panda gripper's width).
     extra_limits: dict[str, tuple[float, float]] = field(default_factory=dict)
     joint_labels: tuple[str, ...] = ()  # optional human names for joint_names
+    synthesis: SynthesisHints = field(default_factory=SynthesisHints)
     notes: str = ""
 
     def __post_init__(self) -> None:
@@ -61,6 +80,12 @@ class HandSpec:
         for fname in ("open_pose", "squeeze"):
             if len(getattr(self, fname)) != n:
                 raise ValueError(f"HandSpec {self.name}: {fname} has {len(getattr(self, fname))} values, expected {n}")
+        bad = set(self.synthesis.init_joints) - set(self.joint_names)
+        if bad:
+            raise ValueError(f"HandSpec {self.name}: synthesis.init_joints names unknown joints {sorted(bad)}")
+        if self.synthesis.generator not in ("", "dexopt", "antipodal"):
+            raise ValueError(f"HandSpec {self.name}: synthesis.generator {self.synthesis.generator!r}; "
+                             "allowed: '', 'dexopt', 'antipodal'")
         unknown = set(self.fingers) - set(FINGERS) - {"left", "right"}
         if unknown:
             raise ValueError(f"HandSpec {self.name}: unknown finger names {sorted(unknown)}")
@@ -114,6 +139,13 @@ class HandSpec:
     def grasp_joints(self, tree_q: np.ndarray) -> np.ndarray:
         """Grasp joint values from tree joint positions (least squares through the coupling)."""
         return np.linalg.lstsq(self.drive_matrix, np.asarray(tree_q, dtype=np.float64), rcond=None)[0]
+
+    @property
+    def generator(self) -> str:
+        """The grasp generator the dataset tools use for this hand (see `SynthesisHints`)."""
+        if self.synthesis.generator:
+            return self.synthesis.generator
+        return "antipodal" if len(self.fingers) == 2 and self.n_joints == 1 else "dexopt"
 
     def finger_of_link(self, link: str) -> str:
         for finger, links in self.fingers.items():
