@@ -34,3 +34,16 @@ def test_rejudge_drops_a_spoiled_grasp_and_keeps_the_rest(tmp_path):
     assert len(kept) == len(rows) - 1 and not any(np.allclose(g.vector, spoiled) for g in kept)
     card = json.loads((tmp_path / "dst" / "rejudge.json").read_text())
     assert card["per_hand"]["panda"]["after"] == len(rows) - 1
+
+
+def test_merge_takes_each_finished_object_once(tmp_path):
+    from dataset_tools.merge import merge
+
+    half = tmp_path / "half"
+    shutil.copytree(FIXTURE, half)
+    (half / "shards" / "mug_000__panda.json").unlink()  # mug_000 unfinished in this source
+    merge([half, FIXTURE], tmp_path / "dst")
+    ds, ref = load_dataset(tmp_path / "dst"), load_dataset(FIXTURE)
+    assert sorted(g.grasp_id for g in ds.grasps) == sorted(g.grasp_id for g in ref.grasps)
+    sources = json.loads((tmp_path / "dst" / "build.json").read_text())["object_sources"]
+    assert sources == {"cube_6cm": str(half), "mug_000": str(FIXTURE)}
