@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import re
 from dataclasses import asdict, dataclass, fields, replace
-from pathlib import Path
 
 import mujoco
 import numpy as np
