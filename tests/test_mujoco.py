@@ -293,7 +293,8 @@ def test_agreement_counts_and_card():
     a = agreement(rows)
     assert list(a) == ["allegro"]
     assert (a["allegro"]["checked"], a["allegro"]["agree"], a["allegro"]["agreement"]) == (4, 2, 0.5)
-    assert a["allegro"]["failures"] == {"object slipped": 1, "object turned": 1}
+    assert a["allegro"]["failures"] == {"object slipped under the load wrist +y": 1,
+                                        "object turned under the load out of the palm (wrist +x)": 1}
     text = "\n".join(card_lines(a))
     assert "| allegro | 4 | 2 | 0.50 |" in text
     assert card_lines({}) == []

@@ -13,10 +13,9 @@ directions on perturbed reference grasps.
 """
 from __future__ import annotations
 
-import re
-
 from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.grasp import Grasp
+from mg_env.protocols import failure_kind
 
 CROSS_CHECK_ENGINES = ("mujoco",)
 COLUMNS = ("cross_check", "cross_check_success", "cross_check_failure")
@@ -68,7 +67,7 @@ def agreement(rows: list[dict]) -> dict:
         if r["cross_check_success"]:
             d["agree"] += 1
         else:
-            why = re.split(r"\s*\d| under ", r["cross_check_failure"])[0]  # the reason without its numbers
+            why = failure_kind(r["cross_check_failure"])
             d["failures"][why] = d["failures"].get(why, 0) + 1
     for d in out.values():
         d["agreement"] = d["agree"] / d["checked"] if d["checked"] else 0.0
