@@ -239,6 +239,9 @@ class MujocoScene:
         s.option.noslip_iterations = cfg.noslip_iterations
         s.option.iterations = cfg.iterations
         s.option.tolerance = cfg.tolerance
+        # MuJoCo silently resets a simulation that blows up; a judge must not: the poses stay
+        # non-finite and the trial's drift checks fail the grasp.
+        s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         if not cfg.multiccd:
             s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
         s.compiler.degree = False
