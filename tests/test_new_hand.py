@@ -1,6 +1,7 @@
 """A fourth hand is a new HandSpec and nothing else: ManiSkill's Ability hand, declared here."""
 import gymnasium as gym
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import mg_env
@@ -40,3 +41,27 @@ def test_fourth_hand_is_just_a_spec():
     far = Grasp("ability", [0.3, 0.0, 0.0], [0.0, 0.0, 0.0], np.zeros(10))
     _, reward, _, _, info = env.step(far)
     assert reward == 0.0 and info["n_contacts"] == 0
+
+
+@pytest.mark.slow
+def test_fourth_hand_gets_accepted_grasps_without_synthesis_code():
+    """The Ability hand has no synthesis code of its own: `HandSpec.generator` picks the energy
+    optimiser, contact candidates are derived from its collision geometry, and the physics judge
+    (env.step, the default hold test) accepts some of its grasps on a primitive."""
+    import torch
+
+    from dataset_tools.synth.filter import PhysicsFilter
+    from dataset_tools.synth.generate import generate
+    from mg_env.objects import load_asset
+
+    torch.set_num_threads(1)
+    register_hand(ABILITY)
+    assert ABILITY.generator == "dexopt"
+    filt = PhysicsFilter("ability", "cylinder_6x12cm")
+    gen = generate(load_asset("cylinder_6x12cm"), "ability", 1, np.random.default_rng(0), filt)
+    assert len(gen.kept) == 1 and filt.n_kept == 1 and gen.report["generator"] == "dexopt"
+    g, info, _ = gen.kept[0]
+    assert g.hand == "ability" and info["success"] and len(info["fingers_in_contact"]) >= 2
+    # and a hand posed away from the object is not accepted by the same judge
+    far = Grasp("ability", g.position + [0.3, 0.0, 0.0], g.rotation, g.joints)
+    assert not filt.test(far)[0]

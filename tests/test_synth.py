@@ -92,3 +92,94 @@ def test_filter_records_info_and_rounds():
     assert np.allclose(g.to_vector(), np.round(g.to_vector(), 5))
     ok, _, info = filt.test(Grasp("panda", [0, 0, 0.3], [np.pi, 0, 0], [0.04]))  # misses the object
     assert not ok and not info["success"]
+
+
+# --- shared hand geometry: the optimiser's torch signed distance is the metrics' numpy one -------
+@pytest.mark.parametrize("hand", ["allegro", "shadow", "panda"])
+def test_torch_hand_geometry_agrees_with_metrics(hand):
+    from mg_env.hands import get_hand
+    from mg_env.metrics.geometry import geom_signed_distance, hand_geoms, hand_signed_distance, link_poses
+
+    torch.set_num_threads(1)
+    spec = get_hand(hand)
+    opt = DexOptimizer(hand, OptimConfig(batch=2), device="cpu")
+    rng = np.random.default_rng(0)
+    for gi, g in enumerate(hand_geoms(spec)):
+        x = rng.uniform(-1.2, 1.2, size=(300, 3)) * min(g.radius, 0.05)
+        ref = geom_signed_distance(g, x)
+        got = opt.geom.local_sd(torch.full((300,), gi), torch.tensor(x, dtype=torch.float32)).numpy()
+        inside = ref < 0
+        assert inside.any() and (~inside).any()
+        assert np.allclose(got[inside], ref[inside], atol=2e-6)  # exact inside, every geom type
+        if g.type == "mesh":  # outside: both positive (numpy: a lower bound, torch: hull planes)
+            assert (got[~inside] > -2e-6).all()
+        else:
+            assert np.allclose(got, ref, atol=2e-6)
+    # posed: the deepest object point inside the hand, culled pair search vs the dense numpy union
+    q = spec.closed_pose(np.asarray(spec.open_pose), 0.3)
+    v = np.concatenate([[0.01, -0.02, 0.03], [0.3, -0.2, 0.5], q])
+    P = link_poses(spec, v)
+    pts = np.concatenate([T[:3, 3] for T in P.values()])[None].reshape(-1, 3)
+    pts = (pts[:, None] + rng.normal(0, 0.01, size=(len(pts), 40, 3))).reshape(-1, 3)
+    ref = np.maximum(0, -hand_signed_distance(spec, P, pts))
+    poses = opt.th.link_poses(torch.tensor(v, dtype=torch.float32)[None])
+    total, deepest = opt.geom.penetration(poses, torch.tensor(pts, dtype=torch.float32))
+    assert ref.max() > 0.002 and abs(float(deepest[0]) - ref.max()) < 2e-5
+    assert float(total[0]) >= ref.sum() - 1e-4  # summed over (point, geom) pairs: >= the union's
+
+
+def test_collision_shape_is_what_physics_sees():
+    from dataset_tools.synth.optimizer import collision_shape
+    from mg_env.metrics import object_query
+
+    cube = load_asset("cube_6cm")  # one hull = the mesh: the two signed distances agree
+    x = np.random.default_rng(0).uniform(-0.05, 0.05, size=(500, 3))
+    assert np.allclose(collision_shape(cube).signed_distance(x), object_query(cube).signed_distance(x), atol=1e-5)
+    mug = load_asset("mug_000")  # the hulls cover the mesh and bulge over its concave parts
+    pc = mug.point_cloud(2048)
+    sd = collision_shape(mug).signed_distance(pc.points - 0.001 * pc.normals)
+    assert np.mean(sd < 0) > 0.97
+    assert np.mean(collision_shape(mug).signed_distance(pc.points + 0.003 * pc.normals) < 0) > 0.1
+
+
+def test_gripper_geometry_derived_from_spec():
+    from dataset_tools.synth.gripper import gripper_geometry
+    from mg_env.hands import get_hand
+
+    geo = gripper_geometry(get_hand("panda"))
+    assert np.allclose(np.abs(geo.finger_axis), [0, 1, 0]) and np.allclose(geo.approach, [0, 0, 1])
+    assert abs(geo.max_opening - 0.08) < 1e-3 and abs(geo.joint_for(0.05) - 0.05) < 1e-3
+    assert 0.09 < geo.depth[0] < geo.depth[1] < 0.112  # the pads, near the finger tips
+    with pytest.raises(ValueError, match="one joint and two fingers"):
+        gripper_geometry(get_hand("allegro"))
+
+
+def test_synthesis_hints_in_hand_spec():
+    from dataclasses import replace
+
+    from mg_env.hands import get_hand
+    from mg_env.hands.spec import SynthesisHints
+
+    assert [get_hand(h).generator for h in ("allegro", "shadow", "panda")] == ["dexopt", "dexopt", "antipodal"]
+    with pytest.raises(ValueError, match="synthesis.generator"):
+        replace(get_hand("allegro"), synthesis=SynthesisHints("magic"))
+    with pytest.raises(ValueError, match="init_joints"):
+        replace(get_hand("allegro"), synthesis=SynthesisHints("dexopt", init_joints={"no_such_joint": (0, 1)}))
+
+
+def test_generate_panda_parts_and_report():
+    """The physics filter judges; kept grasps are spread over the parts the gripper can hold, and
+    a pair short of its request says why, with the failures counted."""
+    from dataset_tools.synth.generate import generate
+
+    asset = load_asset("hammer_000")  # handle and head, both narrower than the 8 cm opening
+    filt = PhysicsFilter("panda", "hammer_000")
+    gen = generate(asset, "panda", 2, np.random.default_rng(0), filt)
+    assert len(gen.kept) == 2 and gen.report["tested"] == filt.n_tested
+    parts = gen.report["parts"]
+    assert all(parts[p]["holdable"] for p in ("handle", "head"))
+    assert parts["handle"]["kept"] >= 1 and parts["head"]["kept"] >= 1
+    assert sum(p["kept"] for p in parts.values()) == 2
+    filt = PhysicsFilter("panda", "cube_6cm")
+    gen = generate(load_asset("cube_6cm"), "panda", 4, np.random.default_rng(0), filt, {"max_tests_factor": 0})
+    assert gen.kept == [] and filt.n_tested == 0 and "reason" in gen.report and "budget 0" in gen.report["reason"]
