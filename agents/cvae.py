@@ -27,6 +27,7 @@ from mg_env.hands import get_hand
 
 from .base import Agent, hand_of, register_agent
 from .common import TEXT_DIM, text_embedder
+from .fitting import back_off, best_fit
 
 
 class GraspCodec:
@@ -136,11 +137,14 @@ def subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarra
 
 @register_agent("cvae")
 class CVAEAgent(Agent):
-    """Only from a checkpoint (`--checkpoint`, written by agents.train_cvae). Option: z_scale
-    (default: the value chosen on the val split at training time, in the checkpoint's config)."""
+    """Only from a checkpoint (`--checkpoint`, written by agents.train_cvae). Options: z_scale
+    (default: the value chosen on the val split at training time, in the checkpoint's config);
+    samples (1): decode this many z per observation and keep the best fit to the observed cloud
+    (agents.fitting, a cheap stand-in for GraspTTA's test-time adaptation); backoff (false): back
+    each decoded hand off along its approach axis until it clears the cloud."""
 
     def __init__(self, model: GraspCVAE | None = None, config: dict | None = None, z_scale: float | None = None,
-                 seed: int = 0):
+                 samples: int = 1, backoff: bool = False, seed: int = 0):
         if model is None or config is None:
             raise ValueError("cvae agent is built from a checkpoint: --checkpoint DIR "
                              "(train one with python -m agents.train_cvae --dataset DATA --out DIR)")
@@ -148,6 +152,9 @@ class CVAEAgent(Agent):
         self.codec = GraspCodec(tuple(config["hands"]))
         self.hands = self.codec.hands
         self.z_scale = float(config.get("z_scale", 1.0) if z_scale is None else z_scale)
+        if int(samples) < 1:
+            raise ValueError(f"cvae: samples must be >= 1, got {samples}")
+        self.samples, self.backoff = int(samples), bool(backoff)
         self._embed = None
         self.seed(seed)
 
@@ -155,6 +162,19 @@ class CVAEAgent(Agent):
         return self.act_batch([obs])[0]
 
     def act_batch(self, observations: list[dict]) -> list[Grasp]:
+        k = self.samples
+        decoded = self.decode_batch([o for o in observations for _ in range(k)])
+        out = []
+        for j, o in enumerate(observations):
+            mine = decoded[j * k:(j + 1) * k]
+            pts = np.asarray(o["points"])
+            if self.backoff:
+                mine = [back_off(g, pts) for g in mine]
+            out.append(best_fit(mine, pts))
+        return out
+
+    def decode_batch(self, observations: list[dict]) -> list[Grasp]:
+        """One decoded grasp per observation, z ~ N(0, z_scale^2 I) from the agent's rng."""
         hands = [self.check_hand(hand_of(o)) for o in observations]
         n_pts = int(self.config["n_points"])
         scales = np.array([float(np.asarray(o["scale"]).reshape(-1)[0]) for o in observations])

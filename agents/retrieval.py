@@ -11,11 +11,10 @@ with shape_norm the median descriptor distance between train objects (so both te
 Transfer: objects of the library share canonical frames per category, so the grasp keeps its
 orientation and joints; its hand centre (agents.common.hand_centre) is moved from the train
 object's frame to the query's: c_q + (s_q / s_t) (h_t - c_t). Optionally (backoff, default on)
-the hand is then backed off along its approach axis in 5 mm steps, up to BACKOFF_MAX, until no
-observed object point lies deeper than BACKOFF_TOL inside the hand (a point-cloud check: the agent
-sees only obs, not the mesh). With candidates = k > 1 the k nearest distinct training grasps are
-all transferred and the one that fits the observed cloud best (`fit_cost`: finger gaps plus
-excess penetration) is returned.
+the hand is backed off along its approach axis until it clears the observed cloud
+(agents.fitting.back_off: a point-cloud check, the agent sees only obs, not the mesh). With
+candidates = k > 1 the k nearest distinct training grasps are all transferred and the one that
+fits the observed cloud best (agents.fitting.fit_cost: finger gaps plus excess penetration) is returned.
 """
 from __future__ import annotations
 
@@ -23,39 +22,14 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
-from mg_env.hands.surface import hand_points
-from mg_env.metrics import points_in_hand_depth_cm
 
 from .base import Agent, hand_of, register_agent
 from .common import hand_centre, object_frame, shape_descriptor, text_embedder
-
-BACKOFF_STEP = 0.005  # m: finer than the fingers' ~2 cm thickness, coarse enough for a few checks
-BACKOFF_MAX = 0.03  # m: beyond 3 cm the fingers no longer reach the surface the example touched
-BACKOFF_TOL = 0.2  # cm: the env forgives small initial penetration; 2 mm leaves margin below its limit
-# Fit of a transferred candidate (candidates > 1): mean finger gap (cm) + PEN_WEIGHT x penetration
-# beyond BACKOFF_TOL (cm). 10: the env fails a grasp for initial penetration, while closing the
-# fingers can make up a gap; 1 mm too deep weighs like 1 cm of gap.
-PEN_WEIGHT = 10.0
-
-
-def fit_cost(grasp: Grasp, points: np.ndarray, tree) -> float:
-    """How well a grasp sits on an observed cloud: mean over fingers of the finger's smallest
-    distance to the cloud (cm) + PEN_WEIGHT * penetration beyond BACKOFF_TOL (cm). Lower is better."""
-    spec = grasp.spec
-    poses = spec.link_poses(grasp.to_matrix(), grasp.joints)
-    hp = hand_points(spec)
-    pts = hp.posed(poses)
-    gap = tree.query(pts)[0] * 100.0
-    names = np.asarray(hp.link_names)[hp.link_index]
-    gaps = [gap[np.isin(names, links)].min() for links in spec.fingers.values() if np.isin(names, links).any()]
-    depth = points_in_hand_depth_cm(spec, poses, points)
-    return float(np.mean(gaps) + PEN_WEIGHT * max(0.0, depth - BACKOFF_TOL))
-
+from .fitting import back_off, best_fit
 
 @register_agent("retrieval")
 class RetrievalAgent(Agent):
@@ -121,25 +95,11 @@ class RetrievalAgent(Agent):
         c_q, s_q = object_frame(obs["points"])
         h_q = c_q + (s_q / s_t) * (v[:3] + R @ h_local - c_t)
         grasp = Grasp(spec.name, h_q - R @ h_local, v[3:6], v[6:])
-        return self._backoff(grasp, np.asarray(obs["points"])) if self.config["backoff"] else grasp
+        return back_off(grasp, np.asarray(obs["points"])) if self.config["backoff"] else grasp
 
     def act(self, obs: dict) -> Grasp:
         rows = self.neighbours(obs, self.config["candidates"])
-        grasps = [self.transfer(i, obs) for i in rows]
-        if len(grasps) == 1:
-            return grasps[0]
-        tree = cKDTree(np.asarray(obs["points"], np.float64))
-        fits = [fit_cost(g, np.asarray(obs["points"]), tree) for g in grasps]
-        return grasps[int(np.argmin(fits))]  # argmin: the nearer neighbour among equal fits
-
-    def _backoff(self, grasp: Grasp, points: np.ndarray) -> Grasp:
-        spec = grasp.spec
-        a = grasp.to_matrix()[:3, :3] @ np.asarray(spec.approach)
-        for k in range(int(round(BACKOFF_MAX / BACKOFF_STEP)) + 1):
-            g = Grasp(spec.name, grasp.position - a * BACKOFF_STEP * k, grasp.rotation, grasp.joints)
-            if points_in_hand_depth_cm(spec, spec.link_poses(g.to_matrix(), g.joints), points) <= BACKOFF_TOL:
-                return g
-        return grasp  # nothing clears: keep the transfer as it was (the env will judge it)
+        return best_fit([self.transfer(i, obs) for i in rows], np.asarray(obs["points"]))
 
     # --- saving ----------------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:

@@ -206,7 +206,7 @@ def test_synthesis_candidates_are_cached_and_timed():
 def test_retrieval_candidates_keep_the_best_fitting_transfer():
     from scipy.spatial import cKDTree
 
-    from agents.retrieval import fit_cost
+    from agents.fitting import fit_cost
 
     agent = make_agent("retrieval", dataset=str(FIXTURE), split="all", objects=["cube_6cm"], candidates=3)
     obs = fixture_obs("allegro", "mug_000")
@@ -220,3 +220,18 @@ def test_retrieval_candidates_keep_the_best_fitting_transfer():
     a = g.to_matrix()[:3, :3] @ np.asarray(get_hand("allegro").approach)
     deep = Grasp("allegro", g.position + 0.02 * a, g.rotation, g.joints)
     assert fit_cost(deep, obs["points"], tree) > fit_cost(g, obs["points"], tree)
+
+
+def test_cvae_samples_keep_the_best_fit(cvae_checkpoint):
+    from agents.fitting import fit_cost
+
+    agent = make_agent("cvae", checkpoint=cvae_checkpoint, samples=4)
+    obs = fixture_obs("allegro")
+    agent.seed(2)
+    decoded = agent.decode_batch([obs] * 4)
+    agent.seed(2)
+    best = agent.act(obs)
+    fits = [fit_cost(g, obs["points"]) for g in decoded]
+    np.testing.assert_allclose(best.to_vector(), decoded[int(np.argmin(fits))].to_vector())
+    with pytest.raises(ValueError, match="samples"):
+        make_agent("cvae", checkpoint=cvae_checkpoint, samples=0)
