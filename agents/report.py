@@ -4,7 +4,8 @@ layout, CSV / JSON, a bar chart, and merging several runs into one table.
     python -m agents.report runs/random runs/retrieval ... [--markdown docs/results.md] [--png P]
 
 A run folder is what `agents.evaluate` writes (records.jsonl + summary.json). With --markdown the
-table replaces the text between `<!-- table:start -->` and `<!-- table:end -->` in that file.
+table replaces the text between `<!-- table:start -->` and `<!-- table:end -->` in that file
+(`--marker NAME`: between `<!-- NAME:start -->` and `<!-- NAME:end -->`).
 """
 from __future__ import annotations
 
@@ -190,6 +191,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="run folders written by agents.evaluate")
     p.add_argument("--markdown", help="a Markdown file with <!-- table:start --> / <!-- table:end --> markers")
+    p.add_argument("--marker", default="table", help="marker name: <!-- NAME:start --> ... <!-- NAME:end -->")
     p.add_argument("--png", help="write a merged bar chart here")
     p.add_argument("--csv", help="write the merged CSV (with intervals) here")
     a = p.parse_args(argv)
@@ -197,7 +199,7 @@ def main(argv=None) -> int:
     md = table_markdown(summaries)
     print(md)
     if a.markdown:
-        replace_between_markers(Path(a.markdown), md)
+        replace_between_markers(Path(a.markdown), md, f"<!-- {a.marker}:start -->", f"<!-- {a.marker}:end -->")
     if a.png:
         bar_chart(summaries, a.png)
     if a.csv:
