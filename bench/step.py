@@ -4,7 +4,11 @@
 
 Targets on a 2-core CPU: step median <= 100 ms (Allegro, Panda), <= 150 ms (Shadow);
 reset to an already-seen object <= 50 ms. Steps are timed with metrics off (physics only) and with
-the default metrics="placed" (penetration, contacts, Q1 of the grasp as placed).
+the default metrics="placed" (penetration, contacts, Q1 of the grasp as placed), for the default
+protocol "hold" and for the legacy "lift" (the cost of the honest test), and the default trial in
+the second engine, MuJoCo (`engine="mujoco"`, mg_env/engines/mujoco.py). Each figure is given as
+wall time and as the CPU time of this process (`time.process_time`), which other processes on a
+busy machine do not inflate.
 """
 from __future__ import annotations
 
@@ -21,9 +25,18 @@ import mg_env
 from mg_env.reference_grasps import good_grasps
 
 
-def stats(xs: list[float]) -> dict:
+def stats(xs: list[float], cpu: list[float] | None = None) -> dict:
     a = np.asarray(xs) * 1000
-    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "n": len(a)}
+    out = {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "n": len(a)}
+    if cpu is not None:
+        out["cpu_median_ms"] = float(np.median(np.asarray(cpu) * 1000))
+    return out
+
+
+def timed(fn):
+    t, c = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t, time.process_time() - c
 
 
 def main() -> None:
@@ -38,38 +51,46 @@ def main() -> None:
         t = time.perf_counter()
         env = gym.make(mg_env.env_id(hand, obj), metrics=None)
         env_m = gym.make(mg_env.env_id(hand, obj), metrics="placed")
+        env_lift = gym.make(mg_env.env_id(hand, obj), metrics=None, protocol="lift")
         env_m.reset(seed=0)
+        env_lift.reset(seed=0)
+        env_mj = gym.make(mg_env.env_id(hand, obj), metrics=None, engine="mujoco")
+        env_mj.reset(seed=0)
         make_s = time.perf_counter() - t
         t = time.perf_counter()
         env.reset(seed=0)
         first_reset = time.perf_counter() - t
-        resets, steps, steps_m, successes = [], [], [], 0
+        resets, successes, successes_mj = [], 0, 0
+        times = {k: ([], []) for k in ("step", "step_with_metrics", "step_lift", "step_mujoco")}
         for k in range(args.trials):
             t = time.perf_counter()
             env.reset(seed=k)
             resets.append(time.perf_counter() - t)
             # jitter the reference grasp a little so that not every trial is identical
             g = mg_env.Grasp(hand, grasp.position + rng.normal(0, 0.002, 3), grasp.rotation, grasp.joints)
-            t = time.perf_counter()
-            _, reward, _, _, info = env.step(g)
-            steps.append(time.perf_counter() - t)
-            successes += int(reward)
-            t = time.perf_counter()
-            env_m.step(g)
-            steps_m.append(time.perf_counter() - t)
+            for key, e in (("step", env), ("step_with_metrics", env_m), ("step_lift", env_lift), ("step_mujoco", env_mj)):
+                (_, reward, _, _, inf), wall, cpu = timed(lambda: e.step(g))
+                times[key][0].append(wall)
+                times[key][1].append(cpu)
+                if key == "step":
+                    successes, info = successes + int(reward), inf
+                successes_mj += int(reward) if key == "step_mujoco" else 0
         results["hands"][hand] = {
             "object": obj, "make_s": make_s, "first_reset_ms": first_reset * 1000,
-            "reset_seen_object": stats(resets), "step": stats(steps), "step_with_metrics": stats(steps_m),
+            "reset_seen_object": stats(resets), **{k: stats(*v) for k, v in times.items()},
             "sim_steps_per_trial": info["sim_steps"], "success_rate": successes / args.trials,
+            "mujoco_success_rate": successes_mj / args.trials,
         }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
-    print("step: metrics=None (physics only); +metrics: metrics='placed' (the default)")
-    print(f"{'hand':8s} {'step median':>12s} {'step p90':>9s} {'+metrics med':>13s} {'reset median':>13s} {'reset p90':>10s} {'sim steps':>9s} {'success':>8s}")
+    print("step: protocol 'hold' (default), metrics=None; +metrics: metrics='placed' (the default); "
+          "lift: legacy protocol, metrics=None; mujoco: 'hold' in MuJoCo, metrics=None. Wall / CPU medians.")
+    print(f"{'hand':8s} {'step':>17s} {'+metrics':>17s} {'lift':>17s} {'mujoco':>17s} {'reset':>9s} {'sim steps':>9s} {'success':>8s} {'mujoco':>7s}")
     for hand, r in results["hands"].items():
-        print(f"{hand:8s} {r['step']['median_ms']:10.1f}ms {r['step']['p90_ms']:7.1f}ms {r['step_with_metrics']['median_ms']:11.1f}ms "
-              f"{r['reset_seen_object']['median_ms']:11.2f}ms {r['reset_seen_object']['p90_ms']:8.2f}ms "
-              f"{r['sim_steps_per_trial']:9d} {r['success_rate']:8.2f}")
+        cols = " ".join(f"{r[k]['median_ms']:6.1f} / {r[k]['cpu_median_ms']:5.1f}ms"
+                        for k in ("step", "step_with_metrics", "step_lift", "step_mujoco"))
+        print(f"{hand:8s} {cols} {r['reset_seen_object']['median_ms']:7.2f}ms {r['sim_steps_per_trial']:9d} "
+              f"{r['success_rate']:8.2f} {r['mujoco_success_rate']:7.2f}")
     print(f"wrote {args.out}")
 
 
