@@ -64,7 +64,10 @@ def test_collision_primitives_match_tree(scenes, hand):
                     continue
                 pos, R = s.data.geom_xpos[g], s.data.geom_xmat[g].reshape(3, 3)
                 size = m.geom_size[g][: len(geom.size)]
-                same_axis = abs(abs(R[:, 2] @ want[:3, 2]) - 1) < 1e-6 if geom.type != "box" else np.allclose(np.abs(R.T @ want[:3, :3]), np.eye(3), atol=1e-6)
+                if geom.type == "box":  # same axes up to signs (a box is symmetric)
+                    same_axis = np.allclose(np.abs(R.T @ want[:3, :3]), np.eye(3), atol=1e-6)
+                else:  # same z axis up to sign
+                    same_axis = abs(abs(R[:, 2] @ want[:3, 2]) - 1) < 1e-6
                 if np.allclose(pos, want[:3, 3], atol=1e-6) and np.allclose(size, geom.size, atol=1e-6) and same_axis:
                     ok = True
             assert ok, f"{hand}: {geom.type} of {name} at {want[:3, 3]} has no MuJoCo twin"
