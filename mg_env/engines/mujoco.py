@@ -45,8 +45,9 @@ class MujocoConfig:
     sim_hz: float = 240.0  # engine steps per second, PhysX's rate. With the implicit drives below, 240, 480
     #                        and 960 Hz gave the same counts (accepted, both kinds of disagreement with
     #                        PhysX) on 120 perturbed reference grasps (bench/results/mujoco_agreement.json);
-    #                        without them (implicitfast) the verdicts depended on the step (issue 15: 54 % at 4 ms ... 83 % at 0.5 ms), the fingers
-    #                        knocking the object away. Must be a multiple of PhysicsConfig.control_hz.
+    #                        without them (implicitfast) the verdicts depended on the step (issue 15:
+    #                        54 % at 4 ms ... 83 % at 0.5 ms), the fingers knocking the object away.
+    #                        Must be a multiple of PhysicsConfig.control_hz.
     integrator: str = "euler"  # semi-implicit Euler; the drives are made implicit by `drive_armature`, not
     #                            by implicitfast: MuJoCo's constraint solver predicts motion with the plain
     #                            mass matrix, so with implicitfast's implicit damping (kv = 10 on 10 g finger
