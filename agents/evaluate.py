@@ -10,7 +10,9 @@ protocol). Metrics (mg_env.metrics, computed on the grasp as placed):
 - CD (cm): Chamfer distance between the predicted and the ground-truth hand point clouds;
 - Pen-d (cm), Q1: from info["metrics"];  Suc.: info["success"];
 - part hit (mid-level samples): the part most of the grasp's fingers touch is the named part;
-- finger IoU (high-level samples): Jaccard of the touching fingers and the named fingers;
+- finger IoU (high-level samples): Jaccard of the touching fingers and the named fingers
+  (both from the contacts of the hand as closed by the simulation, the state the dataset's
+  annotation and so its instructions describe);
 - s / grasp: CPU time of this process inside `agent.act` (time.process_time, because wall time on
   a shared machine measures the neighbours).
 Output folder: records.jsonl (one line per sample, appended atomically; a rerun skips the samples
@@ -74,9 +76,13 @@ def intention(sample: Sample, fingers: dict[str, list[str]]) -> tuple[bool | Non
 
 
 def score(sample: Sample, grasp: Grasp, info: dict) -> dict:
-    """The record of one judged sample (JSON-friendly)."""
+    """The record of one judged sample (JSON-friendly). CD, Pen-d and Q1 are of the grasp as placed
+    (the paper's); intention is read from the contacts of the hand as the simulation closed it
+    (info["metrics_closed"]), the state the dataset's contact annotation, hence its instructions,
+    describe (dataset_tools.synth.annotate)."""
     m = info["metrics"]
-    on_part, iou = intention(sample, m["contacts"]["fingers"])
+    mc = info.get("metrics_closed") or m
+    on_part, iou = intention(sample, mc["contacts"]["fingers"])
     return {
         "id": sample.id, "hand": sample.hand, "object": sample.object_id, "category": sample.category,
         "level": sample.level, "instruction": sample.instruction, "gt_grasp_id": sample.grasp_id,
@@ -85,7 +91,8 @@ def score(sample: Sample, grasp: Grasp, info: dict) -> dict:
         "cd_cm": chamfer_cm(grasp, Grasp.from_vector(sample.hand, sample.gt_vector)),
         "pen_cm": float(m["penetration_cm"]), "q1": None if m["q1"] is None else float(m["q1"]),
         "on_part": on_part, "finger_jaccard": iou,
-        "fingers": sorted(m["contacts"]["fingers"]), "clipped_joints": info["clipped_joints"],
+        "fingers": sorted(mc["contacts"]["fingers"]), "intention_state": "closed" if "metrics_closed" in info else "placed",
+        "clipped_joints": info["clipped_joints"],
     }
 
 
@@ -133,7 +140,8 @@ class EnvJudge:
     def __init__(self, hand: str, objects: list[str], protocol: str | None):
         from mg_env.envs.grasp_env import MultiGraspEnv
 
-        self.env = MultiGraspEnv(hand=hand, objects=objects, **({"protocol": protocol} if protocol else {}))
+        self.env = MultiGraspEnv(hand=hand, objects=objects, metrics="closed",
+                                 **({"protocol": protocol} if protocol else {}))
         self.protocol = self.env.protocol
 
     def observe(self, sample: Sample, seed: int) -> dict:
@@ -169,6 +177,7 @@ class VecJudge:
         import mg_env
 
         kw = {"protocol": protocol} if protocol else {}
+        kw["metrics"] = "closed"
         self.n = num_envs
         self.venv = mg_env.make_vec(mg_env.env_id(hand), num_envs=num_envs, objects=objects, **kw)
         self.protocol = protocol or "env default"
