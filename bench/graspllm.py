@@ -13,12 +13,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+# bench/agents.py would shadow the agents package when this file runs as a script from bench/
+sys.path[:0] = [str(Path(__file__).resolve().parents[1])]
 from agents.graspllm.config import get_config
 from agents.graspllm.data import collate, encode_objects
 from agents.graspllm.encoder import EncoderConfig, PointEncoder
