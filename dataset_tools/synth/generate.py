@@ -113,7 +113,7 @@ def _antipodal_rounds(asset, spec, p, rng, extra, k, physics):
 
     legacy = p["preset"] == "legacy"
     sampler = AntipodalSampler(physics, hand=spec, surface="mesh" if legacy else "hulls", by_part=not legacy)
-    field = ObjectField(asset, 256, "cpu", torch.float32, surface=sampler.surface)
+    field = sampler.field(asset)
     total, budget = 0, p["panda_candidates_factor"] * k
     chunk = budget if legacy else max(8, ANTIPODAL_CHUNK * k)
     stats = extra.setdefault("antipodal", {})

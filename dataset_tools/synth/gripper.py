@@ -13,8 +13,8 @@ fingers; the Panda gripper is one), vectorised, part-aware.
 4. Collision-free approach: the gripper's surface points (`hand_points`), fingers open, posed at
    N_APPROACH poses from the env's pre-grasp (backed off `pregrasp_distance`) to the grasp, must
    all lie outside the object (signed distance > -COLLISION_TOL); at the grasp itself the fingers
-   closed to the grasp opening are checked with PAD_TOL. The signed distance comes from the
-   optimiser's 64^3 object grid; where the grid's verdict is within GRID_TRUST of the tolerance the
+   closed to the grasp opening are checked with PAD_TOL. The signed distance comes from a coarse
+   grid (GRID_SPACING, the optimiser's `ObjectField`); where the grid's verdict is within GRID_TRUST of the tolerance the
    exact distance decides (open3d distance, hull planes for the sign).
 
 The gripper's geometry is derived from its spec (`GripperGeometry`): finger axis, pad depth range
@@ -42,9 +42,11 @@ N_APPROACH = 6
 COLLISION_TOL = 0.001
 PAD_TOL = 0.0015  # m: half the judge's 3 mm initial-penetration limit (its PhysX probe and this grid differ by ~1 mm)
 APPROACHES_PER_PAIR = 4
-RAYS_PER_ROUND = (32, 256)  # candidate rays per vectorised round: 8 per grasp still wanted, within these
+RAYS_PER_GRASP = 8  # rays per grasp still wanted in a vectorised round (about 1 in 3 gives a grasp) ...
+RAYS_PER_ROUND = (16, 256)  # ... within these bounds
 SWEEP_POINTS = 512  # hand points checked on the approach (all 2048 at the grasp pose)
-GRID_TRUST = 0.003  # m: the grid (4-6 mm voxels) decides only farther than this from the tolerance
+GRID_SPACING = 0.006  # m between grid points (triage only)
+GRID_TRUST = 0.004  # m: the grid decides only farther than this from the tolerance (the exact distance nearer)
 PAD_ALIGN = 0.9  # cos: pad surface normals point at the other finger
 PAD_SLAB = 0.002  # m: pad points lie within this of the innermost finger surface
 PAD_DEPTH_SPAN = (0.1, 0.6)  # fraction of the pad's extent along the approach, from its base
@@ -127,6 +129,16 @@ class AntipodalSampler:
         # the approach sweep checks a fixed subset; the grasp pose itself all points
         self._sweep = self._open[np.random.default_rng(0).permutation(len(self._open))[:SWEEP_POINTS]]
 
+    def field(self, asset):
+        """The object's signed-distance grid for triage (coarse: GRID_SPACING; exact checks decide near it)."""
+        import torch
+
+        from .optimizer import GRID_MARGIN, ObjectField
+
+        ext = float(np.ptp(asset.mesh.bounds, axis=0).max()) + 2 * GRID_MARGIN
+        res = int(np.clip(np.ceil(ext / GRID_SPACING) + 1, 16, 48))
+        return ObjectField(asset, 256, "cpu", torch.float32, res=res, surface=self.surface)
+
     def _points_local(self, q: float) -> np.ndarray:
         return self.hp.posed(self.spec.link_poses(np.eye(4), [q]))
 
@@ -161,9 +173,11 @@ class AntipodalSampler:
         sd = self._grid_distance(field, pts.reshape(-1, 3)).reshape(N, P)
         ok = sd.min(1) >= -tol
         unsure = np.flatnonzero((sd.min(1) >= -tol - GRID_TRUST) & (sd.min(1) < -tol + GRID_TRUST))
-        for i in unsure:
-            near = sd[i] < -tol + GRID_TRUST
-            ok[i] = shape.signed_distance(pts[i][near]).min() >= -tol
+        if len(unsure):  # one exact call for the near points of every unsure row
+            near = sd[unsure] < -tol + GRID_TRUST
+            exact = shape.signed_distance(pts[unsure][near])
+            starts = np.r_[0, np.cumsum(near.sum(1))[:-1]]
+            ok[unsure] = np.minimum.reduceat(exact, starts) >= -tol
         return ok
 
     def _collision_free(self, shape, field, T: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -171,7 +185,8 @@ class AntipodalSampler:
         pts = []
         for s in np.linspace(1.0, 0.0, N_APPROACH):
             off = T[:, :3, 3] - T[:, :3, 2] * self.pregrasp * s
-            pts.append(np.einsum("nij,pj->npi", T[:, :3, :3], self._open if s == 0 else self._sweep) + off[:, None])
+            local = self._open if s == 0 else self._sweep
+            pts.append(np.matmul(local[None], T[:, :3, :3].transpose(0, 2, 1)) + off[:, None])
         ok = self._clear(shape, field, np.concatenate(pts, 1), COLLISION_TOL)
         idx = np.flatnonzero(ok)
         if len(idx):  # closed to the grasp opening: the pads may touch
@@ -185,12 +200,8 @@ class AntipodalSampler:
         cast, how many gave a pair the gripper can span, and how many grasps were kept."""
         import open3d as o3d
 
-        import torch
-
-        from .optimizer import ObjectField
-
         query = object_query(asset)  # rays: the mesh
-        field = field or ObjectField(asset, 256, "cpu", torch.float32, surface=self.surface)
+        field = field or self.field(asset)
         shape = field.shape  # collision checks: the chosen surface
         pc = asset.point_cloud(2048, seed=0)
         tri_n = np.asarray(asset.mesh.face_normals)
@@ -203,7 +214,7 @@ class AntipodalSampler:
         max_tries = max_tries or 50 * n
         max_w = self.max_width - WIDTH_MARGIN
         while len(out) < n and tries < max_tries:
-            m = int(np.clip(8 * (n - len(out)), *RAYS_PER_ROUND))
+            m = int(np.clip(RAYS_PER_GRASP * (n - len(out)), *RAYS_PER_ROUND))
             tries += m
             if self.by_part:
                 part = np.array([parts[(tries + j) % len(parts)] for j in range(m)])
