@@ -123,7 +123,15 @@ def make_agent(name: str, checkpoint: str | Path | None = None, **kwargs) -> Age
         if not path.exists():
             raise FileNotFoundError(f"agent {name!r}: checkpoint {str(path)!r} does not exist")
         return cls.load(path, **kwargs)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # an option the agent does not have: name them all
+        if "unexpected keyword argument" not in str(e):
+            raise
+        import inspect
+
+        opts = [p for p in inspect.signature(cls.__init__).parameters if p != "self" and not p.startswith("_")]
+        raise ValueError(f"agent {name!r}: {e}; its options: {opts}") from e
 
 
 def parse_agent_args(pairs: list[str] | None) -> dict:

@@ -70,6 +70,8 @@ def test_unknown_agent_and_bad_arguments_are_clear():
     with pytest.raises(ValueError, match="key=value"):
         parse_agent_args(["batch"])
     assert parse_agent_args(["batch=4", "name=x", "w=[1, 2]"]) == {"batch": 4, "name": "x", "w": [1, 2]}
+    with pytest.raises(ValueError, match=r"agent 'random'.*'dataset'.*its options: \['standoff', 'seed'\]"):
+        make_agent("random", dataset="x")
     with pytest.raises(ValueError, match="standoff"):
         make_agent("random", standoff=[0.05, 0.01])
     with pytest.raises(ValueError, match="needs dataset"):
