@@ -2,7 +2,7 @@
 
     python examples/demo.py [--out outputs/demo]
 
-Prints a table (hand, object, grasp, success, lift height, contacts), saves one PNG per hand
+Prints a table (hand, object, grasp, success, worst drift under the loads, contacts), saves one PNG per hand
 (three shaded views of the hand at its reference grasp on the object mesh, contacts marked by
 finger) and two GIFs of recorded trials: the Allegro reference grasp held, and the same wrist
 pose with the hand open, where the load pulls the object away.
@@ -40,10 +40,10 @@ def main() -> None:
         env = envs.setdefault((hand, obj), gym.make(mg_env.env_id(hand, obj)))
         obs, _ = env.reset(seed=0)
         _, reward, _, _, info = env.step(grasp)
-        rows.append((hand, obj, label, "yes" if reward else "no", f"{info['lift_height'] * 100:6.1f}",
+        rows.append((hand, obj, label, "yes" if reward else "no", f"{info.get('drift', 0.0) * 100:6.1f}",
                      f"{info['max_penetration'] * 100:5.2f}", str(info["n_contacts"]),
                      ",".join(info["fingers_in_contact"]) or "-", info["failure"] or "-"))
-    header = ("hand", "object", "grasp", "success", "lift (cm)", "pen (cm)", "contacts", "fingers", "why not")
+    header = ("hand", "object", "grasp", "success", "drift (cm)", "pen (cm)", "contacts", "fingers", "why not")
     widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
     line = lambda r: "  ".join(str(c).ljust(w) for c, w in zip(r, widths))  # noqa: E731
     print(line(header))
