@@ -30,8 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_tools.synth.conversations import main_part
-from dataset_tools.synth.dataset import load_dataset
+try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
+    from ..dataset_tools.synth.conversations import main_part
+except ImportError:
+    from dataset_tools.synth.conversations import main_part
+try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
+    from ..dataset_tools.synth.dataset import load_dataset
+except ImportError:
+    from dataset_tools.synth.dataset import load_dataset
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.metrics import chamfer_cm

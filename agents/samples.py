@@ -21,8 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_tools.synth.conversations import POINT_TOKEN, main_part
-from dataset_tools.synth.dataset import GraspDataset, load_dataset
+try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
+    from ..dataset_tools.synth.conversations import POINT_TOKEN, main_part
+except ImportError:
+    from dataset_tools.synth.conversations import POINT_TOKEN, main_part
+try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
+    from ..dataset_tools.synth.dataset import GraspDataset, load_dataset
+except ImportError:
+    from dataset_tools.synth.dataset import GraspDataset, load_dataset
 
 SPLITS = ("train", "val", "test", "all")
 

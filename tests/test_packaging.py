@@ -60,7 +60,8 @@ for name in ("agents", "dataset_tools"):
         raise SystemExit(f"top-level {name} is installed")
     except ImportError:
         pass
-from mg_env.agents.base import Agent  # noqa: F401
+from mg_env.agents.base import Agent, make_agent  # noqa: F401
+import mg_env.agents.evaluate, mg_env.agents.samples, mg_env.agents.retrieval  # noqa: E401,F401  (they use dataset_tools)
 from mg_env.dataset_tools.build import main
 from mg_env.dataset_tools.synth.contacts import load_candidates
 from mg_env.dataset_tools.synth.dataset import load_dataset
@@ -70,6 +71,8 @@ assert main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-objec
 ds = load_dataset(out)
 print("grasps", len(ds.grasps), "conversations", len(ds.conversations))
 assert len(ds.grasps) == 1 and len(ds.conversations) >= 5
+from mg_env.agents.samples import load_samples
+assert load_samples(out, split="all"), "no evaluation samples from the wheel's dataset tools"
 '''
 
 

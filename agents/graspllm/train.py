@@ -154,7 +154,10 @@ def plot_curves(log: list, path: Path) -> None:
 
 
 def train(config: str, data: str, out: str, hands: list[str] | None = None, overrides: dict | None = None) -> dict:
-    from dataset_tools.synth.dataset import load_dataset
+    try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
+        from ...dataset_tools.synth.dataset import load_dataset
+    except ImportError:
+        from dataset_tools.synth.dataset import load_dataset
 
     cfg = get_config(config, **(overrides or {}))
     torch.set_num_threads(cfg.threads)
