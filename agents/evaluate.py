@@ -60,6 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--limit", type=int, default=None, help="at most N samples per hand (seeded subset)")
     p.add_argument("--seed", type=int, default=0, help="subset and per-sample agent seeds")
     p.add_argument("--protocol", default=None, help="env protocol (default: the env's own, the honest test)")
+    p.add_argument("--engine", default="physx", choices=("physx", "mujoco"),
+                   help="the judge's physics engine (mujoco: the second judge, same protocol)")
     p.add_argument("--num-envs", type=int, default=1, help="envs side by side through mg_env.make_vec (processes)")
     p.add_argument("--name", default=None, help="row name in the tables (default: the agent name)")
     p.add_argument("--out", required=True, help="output folder (resumable)")
@@ -143,10 +145,10 @@ def check_run_config(out: Path, config: dict) -> None:
 class EnvJudge:
     """One in-process env per hand: reset to the sample's object + instruction, step its grasp."""
 
-    def __init__(self, hand: str, objects: list[str], protocol: str | None):
+    def __init__(self, hand: str, objects: list[str], protocol: str | None, engine: str = "physx"):
         from mg_env.envs.grasp_env import MultiGraspEnv
 
-        self.env = MultiGraspEnv(hand=hand, objects=objects, metrics="closed",
+        self.env = MultiGraspEnv(hand=hand, objects=objects, metrics="closed", engine=engine,
                                  **({"protocol": protocol} if protocol else {}))
         self.protocol = self.env.protocol
 
@@ -179,11 +181,11 @@ def unbatch(info, i: int):
 class VecJudge:
     """`num_envs` envs in processes (mg_env.make_vec): each call judges up to num_envs grasps at once."""
 
-    def __init__(self, hand: str, objects: list[str], protocol: str | None, num_envs: int):
+    def __init__(self, hand: str, objects: list[str], protocol: str | None, num_envs: int, engine: str = "physx"):
         import mg_env
 
         kw = {"protocol": protocol} if protocol else {}
-        kw["metrics"] = "closed"
+        kw["metrics"], kw["engine"] = "closed", engine
         self.n = num_envs
         self.venv = mg_env.make_vec(mg_env.env_id(hand), num_envs=num_envs, objects=objects, **kw)
         self.protocol = protocol or "env default"
@@ -214,10 +216,10 @@ class VecJudge:
 # --- the loop ----------------------------------------------------------------------------------------
 def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0, protocol: str | None = None,
              name: str | None = None, config: dict | None = None, progress: bool = True,
-             num_envs: int = 1) -> dict:
+             num_envs: int = 1, engine: str = "physx") -> dict:
     """Judge `agent` on `samples` through env.step (one env per hand, or `num_envs` of them through
     mg_env.make_vec), append records to out/records.jsonl, write the summary files, return the summary.
-    protocol None = the env's default (the honest test)."""
+    protocol None = the env's default (the honest test); engine "mujoco" judges with the second engine."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -225,7 +227,8 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
     name = name or agent.name
     for hand in sorted({s.hand for s in samples}):
         agent.check_hand(hand)
-    check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol or "env default", **(config or {})})
+    check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol or "env default", **(config or {}),
+                           **({"engine": engine} if engine != "physx" else {})})
     path = out / "records.jsonl"
     done = {r["id"] for r in read_records(path)}
     todo = [s for s in samples if s.id not in done]
@@ -239,8 +242,8 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
         for (hand, object_id), group in groups.items():
             if hand not in judges:
                 objects = sorted({t.object_id for t in samples if t.hand == hand})
-                judges[hand] = (EnvJudge(hand, objects, protocol) if num_envs <= 1
-                                else VecJudge(hand, objects, protocol, num_envs))
+                judges[hand] = (EnvJudge(hand, objects, protocol, engine) if num_envs <= 1
+                                else VecJudge(hand, objects, protocol, num_envs, engine))
                 protocols.add(judges[hand].protocol)
             judge = judges[hand]
             for k in range(0, len(group), max(1, num_envs)):
@@ -258,7 +261,7 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
             j.close()
     ids = {s.id for s in samples}
     records = [r for r in read_records(path) if r["id"] in ids]
-    meta = {"seed": seed, "protocol": protocol or "env default", **(config or {}),
+    meta = {"seed": seed, "protocol": protocol or "env default", "engine": engine, **(config or {}),
             "env_protocols": sorted(protocols),
             "agent_stats": agent.stats(),  # of this invocation only (a resumed run counts its own part)
             "n_clipped": sum(bool(r["clipped_joints"]) for r in records)}
@@ -303,7 +306,7 @@ def main(argv=None) -> int:
     config = {"dataset": str(Path(a.dataset).resolve()), "split": a.split, "hands": a.hands, "limit": a.limit,
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
     summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
-                       num_envs=a.num_envs)
+                       num_envs=a.num_envs, engine=a.engine)
     print((Path(a.out) / "table.md").read_text())
     print(f"{summary['n']} samples; files in {a.out}")
     return 0

@@ -163,3 +163,14 @@ def test_vector_envs_give_the_same_records(samples, tmp_path):
     ra, rb = (sorted(read_records(p / "records.jsonl"), key=lambda r: r["id"]) for p in (tmp_path / "one", tmp_path / "two"))
     assert [[r[f] for f in fields] for r in ra] == [[r[f] for f in fields] for r in rb]
     assert one["average"]["success"] == two["average"]["success"]
+
+
+def test_second_judge_scores_through_the_same_command(samples, tmp_path):
+    """--engine mujoco: the same samples judged by MuJoCo (same protocol); far away fails there too."""
+    few = [s for s in samples if s.hand == "panda"][:1]
+    summary = evaluate(make_agent("oracle"), few, tmp_path / "oracle", seed=0, progress=False, engine="mujoco")
+    assert summary["n"] == 1
+    run = json.loads((tmp_path / "oracle" / "run.json").read_text())
+    assert run["engine"] == "mujoco"
+    far = evaluate(make_agent("far"), few, tmp_path / "far", seed=0, progress=False, engine="mujoco")
+    assert far["hands"]["panda"]["success"]["mean"] == 0.0
