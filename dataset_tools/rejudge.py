@@ -18,6 +18,7 @@ from collections import Counter
 from pathlib import Path
 
 from .build import BUILD_FILE, finalize, grasp_row, shard_name
+from .merge import HANDS, complete_objects
 
 
 def rejudge_shard(src: str, dst: str, object_id: str, hand: str) -> dict:
@@ -54,13 +55,10 @@ def rejudge_shard(src: str, dst: str, object_id: str, hand: str) -> dict:
     return stats
 
 
-def finished_shards(src: Path, objects: list[str] | None) -> list[tuple[str, str]]:
-    pairs = []
-    for p in sorted((src / "shards").glob("*.json")):
-        o, _, h = p.stem.partition("__")
-        if (objects is None or o in objects) and p.with_suffix(".parquet").exists():
-            pairs.append((o, h))
-    return pairs
+def shard_hands(src: Path) -> list[str]:
+    """Hands with finished shards in `src`, the built-in ones first."""
+    found = {p.stem.partition("__")[2] for p in (src / "shards").glob("*.json")}
+    return [h for h in HANDS if h in found] + sorted(found - set(HANDS))
 
 
 def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, workers: int = 1,
@@ -70,17 +68,13 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
     from mg_env.cache import atomic_write_json
 
     src, dst = Path(src), Path(dst)
-    pairs = finished_shards(src, objects)
-    if not pairs:
-        raise SystemExit(f"rejudge: {src} has no finished shards")
+    hands = shard_hands(src)
+    complete = [o for o in complete_objects(src, hands) if objects is None or o in objects]
+    if not complete:
+        raise SystemExit(f"rejudge: {src} has no object with finished shards for all of {hands}")
+    pairs = [(o, h) for o in complete for h in hands]
     (dst / "shards").mkdir(parents=True, exist_ok=True)
     src_build = json.loads((src / BUILD_FILE).read_text()) if (src / BUILD_FILE).exists() else {}
-    objs = sorted({o for o, _ in pairs})
-    hands = [h for h in ("allegro", "shadow", "panda") if any(p[1] == h for p in pairs)]
-    hands += sorted({h for _, h in pairs} - set(hands))
-    pairs = [(o, h) for o in objs for h in hands if (o, h) in set(pairs)]  # complete objects only below
-    complete = [o for o in objs if all((o, h) in set(pairs) for h in hands)]
-    pairs = [(o, h) for o, h in pairs if o in complete]
     bar = tqdm(total=len(pairs), desc="rejudge", disable=not progress)
     stats = []
     if workers > 1:

@@ -105,13 +105,19 @@ def motion(start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
     return drift, float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def probe_placed(t: Trial) -> tuple[list, float]:
+    """Contacts of the hand placed exactly at the grasp, the object held still, and their deepest
+    penetration (m): what the initial-penetration rule judges."""
+    t.scene.place_object()
+    t.scene.set_hand(t.T_grasp, t.spec.tree_qpos(t.grasp.joints))
+    contacts = t.scene.probe_contacts()
+    return contacts, max([0.0] + [-sep for _, sep, _ in contacts])
+
+
 def place_and_close(t: Trial) -> dict:
     """Initial penetration at the grasp pose, then approach, ramped close and squeeze."""
     s, spec, ph = t.scene, t.spec, t.physics
-    s.place_object()
-    s.set_hand(t.T_grasp, spec.tree_qpos(t.grasp.joints))
-    initial = s.probe_contacts()
-    max_pen = max([0.0] + [-sep for _, sep, _ in initial])
+    initial, max_pen = probe_placed(t)
     initial_links = sorted(l for l, sep, _ in initial if sep <= ph.touch_distance)
 
     approach_world = t.T_grasp[:3, :3] @ np.asarray(spec.approach)

@@ -85,18 +85,14 @@ GAPS = (0.005, 0.01, 0.02)  # m below touching
 
 def touching_depth(env, offset) -> float:
     """The smallest `below` at which the open palm-up hand is no deeper than 1 mm in the object."""
-    from .protocols import Trial
+    from .protocols import Trial, probe_placed
 
+    s = env.sim
     lo, hi = -0.05, 0.30  # wrist height range below the object centre, m
     for _ in range(14):
         mid = (lo + hi) / 2
-        g = palm_up_carry(env.spec_hand.name, offset, mid)
-        s = env.sim
         s.reset()
-        t = Trial(s, s.spec, s.physics, g)
-        s.place_object()
-        s.set_hand(t.T_grasp, s.spec.tree_qpos(g.joints))
-        pen = max([0.0] + [-sep for _, sep, _ in s.probe_contacts()])
+        _, pen = probe_placed(Trial(s, s.spec, s.physics, palm_up_carry(env.spec_hand.name, offset, mid)))
         lo, hi = (mid, hi) if pen > 0.001 else (lo, mid)
     return hi
 
