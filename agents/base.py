@@ -32,7 +32,9 @@ BUILTIN_MODULES: dict[str, str] = {
     "cvae": ".cvae",
     "oracle": ".oracle",
     "far": ".oracle",
+    "reference": ".oracle",
     "graspllm": ".graspllm.agent",
+    "refined": ".refiner.agent",
 }
 
 

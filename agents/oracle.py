@@ -44,3 +44,27 @@ class FarAgent(Agent):
         u = self.rng.normal(size=3)
         u /= np.linalg.norm(u)
         return grasp_facing(spec, centre + u * self.distance, -u, 0.0, np.asarray(spec.open_pose))
+
+
+@register_agent("reference")
+class ReferenceAgent(Agent):
+    """The hand-written reference grasp of each hand (mg_env.reference_grasps.good_grasps), moved by
+    `shift` (m, along the wrist frame's `axis`): a deliberately spoiled base agent with a known fix,
+    for testing refiners. Only for the reference object of each hand."""
+
+    def __init__(self, shift: float = 0.0, axis: int = 0, seed: int = 0):
+        from mg_env.reference_grasps import good_grasps
+
+        if not abs(float(shift)) <= 0.1 or axis not in (0, 1, 2):
+            raise ValueError(f"reference agent: shift within +-0.1 m and axis 0, 1 or 2; got {shift}, {axis}")
+        self.grasps = good_grasps()
+        self.hands = tuple(self.grasps)
+        self.shift, self.axis = float(shift), int(axis)
+        self.seed(seed)
+
+    def act(self, obs: dict) -> Grasp:
+        obj, g = self.grasps[self.check_hand(hand_of(obs))]
+        if obs["object"] != obj:
+            raise ValueError(f"reference agent: the {g.hand} reference grasp is for {obj!r}, not {obs['object']!r}")
+        R = g.to_matrix()[:3, :3]
+        return Grasp(g.hand, g.position + self.shift * R[:, self.axis], g.rotation, g.joints)

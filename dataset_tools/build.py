@@ -1,7 +1,11 @@
 """Build a Multi-GraspSet-style dataset: synthesis -> physics filter -> annotation -> conversations.
 
     python -m dataset_tools.build --hands allegro shadow panda --objects 2 --grasps-per-object 4 \
-        --out DIR [--workers W] [--ray] [--seed S] [--object-ids ID ...] [--max-shards N]
+        --out DIR [--workers W] [--ray] [--seed S] [--object-ids ID ... | --all-objects] [--max-shards N]
+
+Dataset v1 (every library object x the three hands, resumable, shards committed as they finish):
+
+    python -m dataset_tools.build --all-objects --grasps-per-object 8 --out datasets/multigraspset_v1 --workers 2
 
 Work is split in (object, hand) shards (`run_shard`), each written atomically to
 DIR/shards/; a rerun skips finished shards (resume). `--max-shards N` stops after N new shards (how
@@ -113,6 +117,7 @@ def grasp_row(asset, hand: str, j: int, g, info: dict, energy: float | None) -> 
         "category": asset.category, "split": split_of(oid),
         "source": "dexopt" if hand in DEX_HANDS else "antipodal",
         "grasp": canonical(np.concatenate([g.position, g.rotation, g.joints])).tolist(),
+        "closed_grasp": [float(x) for x in info["closed_grasp"]],  # the hand as physics closed it
         "energy": energy, "lift_height": info["lift_height"], "drift": info["drift"],
         "max_penetration": info["max_penetration"], "penetration_cm": ann["penetration_cm"], "q1": ann["q1"],
         "fingers_in_contact": list(info["fingers_in_contact"]), "contact_parts": ann["contact_parts"],
@@ -135,15 +140,18 @@ def reannotate(out: str | Path) -> int:
     n = 0
     for path in sorted((Path(out) / "shards").glob("*.parquet")):
         rows = read_rows(path)
-        for r in rows:
-            r.update(annotate(Grasp.from_vector(r["hand"], r["grasp"]), load_asset(r["object_id"])))
+        for r in rows:  # contacts of the hand as closed (shards built before that column: as stored)
+            closed = Grasp.from_vector(r["hand"], r["closed_grasp"]) if r.get("closed_grasp") is not None else None
+            r.update(annotate(Grasp.from_vector(r["hand"], r["grasp"]), load_asset(r["object_id"]), closed=closed))
         write_parquet(path, rows)
         n += len(rows)
     return n
 
 
-def choose_objects(n: int, seed: int) -> list[str]:
-    """`n` library objects, spread evenly over all categories (round robin, seeded order in each)."""
+def choose_objects(n: int, seed: int, build_order: bool = False) -> list[str]:
+    """`n` library objects, spread evenly over all categories (round robin, seeded order in each).
+    Sorted by id, or with `build_order` in the round-robin order itself: the order the shards are
+    built in, so that an interrupted build of the whole library covers every category evenly."""
     from mg_env.objects import list_categories, list_objects
 
     rng = np.random.default_rng(seed)
@@ -153,7 +161,7 @@ def choose_objects(n: int, seed: int) -> list[str]:
         for pool in pools:
             if pool and len(chosen) < n:
                 chosen.append(str(pool.pop(0)))
-    return sorted(chosen)
+    return chosen if build_order else sorted(chosen)
 
 
 def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None,
@@ -197,7 +205,9 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
                               for s in shard_stats if s["n_kept"] == 0]}
     atomic_write_json(out / "stats.json", stats)
     atomic_write_bytes(out / "README.md", dataset_card(stats).encode())
-    write_manifest(out, build=request or {"hands": hands, "objects": objects, "seed": seed},
+    conv_source = "regenerable" if rewrite is None else "rewritten"  # may grasps + seed reproduce them?
+    write_manifest(out, build={**(request or {"hands": hands, "objects": objects, "seed": seed}),
+                               "conversations": conv_source},
                    counts={"grasps": len(rows), "conversations": len(convs), "shards": len(shard_stats)})
     return stats
 
@@ -439,6 +449,8 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", type=int_at_least(1), default=2,
                     help="number of objects (chosen by seed) unless --object-ids")
     ap.add_argument("--object-ids", nargs="+", default=None)
+    ap.add_argument("--all-objects", action="store_true",
+                    help="every library object, built category by category in turn (how v1 is built)")
     ap.add_argument("--grasps-per-object", type=int_at_least(1), default=4)
     ap.add_argument("--out", required=True)
     ap.add_argument("--workers", type=int_at_least(1), default=1)
@@ -462,6 +474,11 @@ def main(argv=None) -> int:
     try:
         if a.object_ids:
             objects = a.object_ids
+        elif a.all_objects:
+            from mg_env.objects import list_objects
+
+            by_category = choose_objects(len(list_objects()), a.seed, build_order=True)
+            objects = sorted(set(list_objects()) - set(by_category)) + by_category  # the primitives first
         else:
             objects = choose_objects(a.objects, a.seed)
             if len(objects) < a.objects:

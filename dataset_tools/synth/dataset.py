@@ -4,7 +4,9 @@ Layout of a dataset folder:
 - shards/<object>__<hand>.parquet + .json: one per (object, hand); the .json (stats) is written
   last, both atomically (temp file + os.replace): a shard is finished iff its .json exists.
 - grasps.parquet: all kept grasps (one row each, see GRASP_SCHEMA).
-- conversations.jsonl: LLaVA-style conversations, each referencing rows by `grasp_ids`.
+- conversations.jsonl: LLaVA-style conversations, each referencing rows by `grasp_ids`. Derived
+  deterministically from the grasps and the build seed: a shipped dataset may leave it out of git
+  (v1 does); `load_dataset` regenerates it and checks it against the manifest's checksum.
 - bounds.json: per hand, per grasp dimension, lower / upper over the train split (for binning).
 - stats.json, README.md: counts (Table-1 style) and acceptance rates per hand.
 - build.json: the build parameters, written first (marks the folder as a dataset of this tool).
@@ -36,6 +38,7 @@ DATASET_FILES = ("grasps.parquet", "conversations.jsonl", "bounds.json", "stats.
 GRASP_SCHEMA = pa.schema([
     ("grasp_id", pa.string()), ("hand", pa.string()), ("object_id", pa.string()), ("category", pa.string()),
     ("split", pa.string()), ("source", pa.string()), ("grasp", pa.list_(pa.float64())),
+    ("closed_grasp", pa.list_(pa.float64())),  # the hand as the simulation closed it (null in older builds)
     ("energy", pa.float64()), ("lift_height", pa.float64()), ("drift", pa.float64()),
     ("max_penetration", pa.float64()), ("penetration_cm", pa.float64()), ("q1", pa.float64()),
     ("fingers_in_contact", pa.list_(pa.string())), ("contact_parts", pa.list_(pa.string())),
@@ -59,7 +62,7 @@ def rows_to_table(rows: list[dict]) -> pa.Table:
 
 def write_parquet(path: Path, rows: list[dict]) -> None:
     sink = pa.BufferOutputStream()
-    pq.write_table(rows_to_table(rows), sink)
+    pq.write_table(rows_to_table(rows), sink, compression="zstd")
     atomic_write_bytes(Path(path), sink.getvalue().to_pybytes())
 
 
@@ -106,6 +109,7 @@ class GraspRecord:
     contacts: dict
     contact_text_detailed: str
     contact_text_general: str | None
+    closed_grasp: list | None = None  # the hand as the simulation closed it (None in builds before it)
     cross_check: str | None = None  # the second engine, None when the build did not cross-check
     cross_check_success: bool | None = None
     cross_check_failure: str | None = None
@@ -191,12 +195,60 @@ def check_manifest(root: Path) -> dict | None:
     return doc
 
 
+def dataset_dirs() -> list[Path]:
+    """Where named datasets live: $MG_ENV_DATASETS (os.pathsep-separated), then the checkout's datasets/."""
+    import os
+
+    dirs = [Path(d) for d in os.environ.get("MG_ENV_DATASETS", "").split(os.pathsep) if d]
+    here = Path(__file__).resolve()
+    for up in (here.parents[2], here.parents[3]):  # checkout: <repo>/dataset_tools/synth; wheel: one deeper
+        if (up / "datasets").is_dir():
+            dirs.append(up / "datasets")
+    return dirs
+
+
+def resolve_dataset(name_or_path: str | Path) -> Path:
+    """A dataset folder from a path, or from a name such as "multigraspset_v1" (see `dataset_dirs`)."""
+    path = Path(name_or_path)
+    if path.exists() or len(path.parts) != 1:
+        return path
+    for d in dataset_dirs():
+        if (d / path).is_dir():
+            return d / path
+    known = sorted({p.name for d in dataset_dirs() for p in d.iterdir() if (p / BUILD_FILE).exists()})
+    raise FileNotFoundError(f"no dataset {str(name_or_path)!r}: not a folder, and not a name in "
+                            f"{[str(d) for d in dataset_dirs()]} (known: {known}); set MG_ENV_DATASETS to add folders")
+
+
+def regenerate_conversations(root: Path, manifest: dict) -> None:
+    """Write conversations.jsonl from grasps.parquet and the build seed (what the build wrote, byte for
+    byte; check_manifest verifies it). Only for builds whose conversations were not LLM-rewritten."""
+    from mg_env.objects import load_asset
+
+    from .conversations import make_conversations
+
+    build = manifest.get("build", {})
+    if build.get("conversations", "regenerable") != "regenerable":
+        raise FileNotFoundError(f"{root}: conversations.jsonl is missing and was LLM-rewritten at build time: "
+                                "it cannot be regenerated")
+    rows = read_rows(root / "grasps.parquet")
+    objects = build.get("objects") or sorted({r["object_id"] for r in rows})
+    parts = {o: list(load_asset(o).part_names) for o in objects}
+    convs = make_conversations(rows, parts, seed=int(build.get("seed", 0)))
+    atomic_write_bytes(root / "conversations.jsonl",
+                       "".join(json.dumps(c, sort_keys=True) + "\n" for c in convs).encode())
+
+
 def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspDataset:
-    """A finished dataset, verified against its manifest (counts and checksums).
+    """A finished dataset, verified against its manifest (counts and checksums); `root` is a folder or
+    the name of a shipped dataset ("multigraspset_v1": `resolve_dataset`). A dataset shipped without
+    conversations.jsonl gets it regenerated on first load (and checked against the manifest).
 
     `require_agreement`: only the grasps the second judge (build `--cross-check`) accepted too, and the
     conversations whose grasps all remain; an error for a dataset built without a cross-check."""
-    root = Path(root)
+    root = resolve_dataset(root)
+    if (root / MANIFEST).exists() and (root / "grasps.parquet").exists() and not (root / "conversations.jsonl").exists():
+        regenerate_conversations(root, json.loads((root / MANIFEST).read_text()))
     if not (root / "grasps.parquet").exists():
         raise FileNotFoundError(f"{root} has no grasps.parquet: not a finished dataset (run dataset_tools.build)")
     manifest = check_manifest(root)

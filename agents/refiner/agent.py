@@ -1,0 +1,76 @@
+"""`Refined(base, refiner)`: any agent's grasp, corrected by a trained refiner (agents/refiner/train.py).
+
+    agent = Refined(make_agent("retrieval", dataset=D), load_refiner("agents/checkpoints/refiner_v0h"))
+    grasp = agent.act(obs)
+
+From the evaluation command: `--agent refined --agent-arg base=retrieval --agent-arg
+base_args='{"dataset": "D"}' --agent-arg refiner=FOLDER` (or `base_checkpoint=FOLDER` for a
+trained base such as the cvae). The refiner applies the deterministic residual tanh(mean), so the
+refined agent is as deterministic as its base.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mg_env.grasp import Grasp
+
+from ..base import Agent, hand_of, make_agent, register_agent
+from .features import REFINER_HANDS, apply_residual, refiner_features
+from .policy import RefinerPolicy
+
+
+def load_refiner(path: str | Path) -> RefinerPolicy:
+    """The policy of a refiner checkpoint folder (policy.pt from agents.refiner.train)."""
+    path = Path(path)
+    if not (path / "policy.pt").exists():
+        raise FileNotFoundError(f"refiner checkpoint {str(path)!r} has no policy.pt "
+                                "(train one: python -m agents.refiner.train --out FOLDER)")
+    policy = RefinerPolicy()
+    policy.load_state_dict(torch.load(path / "policy.pt", weights_only=True))
+    return policy.eval()
+
+
+@register_agent("refined")
+class Refined(Agent):
+    """A base agent's proposal plus the refiner's bounded residual. Options (from the command line):
+    base (agent name), base_args (its options, a dict), base_checkpoint (its folder), refiner
+    (a refiner checkpoint folder)."""
+
+    def __init__(self, base: Agent | str = "retrieval", refiner: RefinerPolicy | str | Path | None = None,
+                 base_args: dict | None = None, base_checkpoint: str | None = None):
+        if isinstance(base, str):
+            base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
+        if refiner is None:
+            raise ValueError("refined agent needs refiner=FOLDER (a checkpoint of agents.refiner.train)")
+        self.base = base
+        self.refiner = refiner if isinstance(refiner, RefinerPolicy) else load_refiner(refiner)
+        self.hands = tuple(h for h in REFINER_HANDS if base.supports(h))
+        self.name = f"{base.name}+refiner"
+        self.t_refine = 0.0
+        self.seed(0)
+
+    def seed(self, seed: int) -> None:
+        super().seed(seed)
+        self.base.seed(seed)
+
+    def act(self, obs: dict) -> Grasp:
+        return self.act_batch([obs])[0]
+
+    def act_batch(self, observations: list[dict]) -> list[Grasp]:
+        proposals = self.base.act_batch(observations)
+        t = time.process_time()
+        feats = [refiner_features(o, g) for o, g in zip(observations, proposals)]
+        points = torch.as_tensor(np.stack([f["points"] for f in feats]))
+        state = torch.as_tensor(np.stack([f["state"] for f in feats]))
+        residual = self.refiner.residual(points, state).numpy()
+        out = [apply_residual(g, r) for g, r in zip(proposals, residual)]
+        self.t_refine += time.process_time() - t
+        return out
+
+    def stats(self) -> dict:
+        return {**self.base.stats(), "refine_cpu_s": self.t_refine}

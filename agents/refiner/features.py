@@ -1,0 +1,107 @@
+"""What a refiner sees of a proposed grasp, and how its output changes the grasp.
+
+The refiner corrects a grasp locally, so it looks at the object from the proposed hand: the
+object points nearest the hand centre expressed in the proposed wrist frame, and, per finger, the
+vector from the finger's closest surface point to the nearest object point (the gap each finger
+would have to close), plus the proposal's joints, its penetration into the observed cloud and the
+object's size. Everything comes from the env observation and the proposal: never the mesh, never
+the physics.
+
+Its output is a residual in [-1, 1] per grasp dimension, scaled by `RESIDUAL` and applied in the
+proposed wrist frame (`apply_residual`), so the refined grasp is always valid: within the residual
+bounds of the proposal, joints within their limits, wrist within the env's workspace.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from mg_env.grasp import POSITION_LIMIT, Grasp
+from mg_env.hands import get_hand
+from mg_env.hands.surface import hand_points
+from mg_env.metrics import points_in_hand_depth_cm
+
+from ..common import hand_centre
+
+# The hands one refiner network serves (one output head each); the feature layout pads to the largest.
+REFINER_HANDS = ("allegro", "shadow", "panda")
+MAX_FINGERS = 5  # Shadow's five; Allegro has 4, the Panda 2 (the rest is masked)
+MAX_JOINTS = 22  # Shadow's 22 grasp joints; Allegro 16, Panda 1
+MAX_DIM = 6 + MAX_JOINTS  # residual length (the vector env's action): wrist 6 + joints, padded
+N_LOCAL_POINTS = 256  # object points nearest the hand centre: a max-pooled PointNet is stable by a few hundred
+LENGTH_SCALE = 0.1  # m: wrist-frame coordinates are divided by this (hand-sized, so features are O(1))
+STATE_DIM = len(REFINER_HANDS) + MAX_JOINTS + 5 * MAX_FINGERS + 1 + 3 + 1
+
+
+@dataclass(frozen=True)
+class ResidualBounds:
+    """The largest correction per grasp dimension (residual 1.0 maps to this)."""
+
+    position: float = 0.03  # m per wrist-frame axis: a 2 cm misplacement plus margin; beyond ~3 cm the
+    # fingers no longer reach the surface the proposal aimed at (agents.fitting.BACKOFF_MAX): another grasp
+    rotation: float = 0.25  # rad per wrist-frame axis (14 deg): re-aims the approach without leaving the part
+    joint_fraction: float = 0.2  # of each joint's range (Allegro ~0.3 rad; Panda width 1.6 cm)
+
+
+RESIDUAL = ResidualBounds()
+
+
+def hand_index(hand: str) -> int:
+    hand = get_hand(hand).name
+    if hand not in REFINER_HANDS:
+        raise ValueError(f"the refiner serves hands {list(REFINER_HANDS)}, not {hand!r}")
+    return REFINER_HANDS.index(hand)
+
+
+def apply_residual(grasp: Grasp, residual: np.ndarray, bounds: ResidualBounds = RESIDUAL) -> Grasp:
+    """`grasp` corrected by `residual` (values in [-1, 1], clipped; length >= its grasp_dim, extra
+    entries ignored): wrist moved and turned in its own frame, joints moved, all within bounds."""
+    spec = grasp.spec
+    a = np.clip(np.asarray(residual, dtype=np.float64).reshape(-1)[: spec.grasp_dim], -1.0, 1.0)
+    if len(a) < spec.grasp_dim or not np.all(np.isfinite(a)):
+        raise ValueError(f"residual: need {spec.grasp_dim} finite values for the {spec.name}, got {len(a)}")
+    R = Rotation.from_rotvec(grasp.rotation)
+    position = np.clip(grasp.position + R.apply(bounds.position * a[:3]), -POSITION_LIMIT, POSITION_LIMIT)
+    rotation = (R * Rotation.from_rotvec(bounds.rotation * a[3:6])).as_rotvec()  # norm <= pi
+    lim = spec.joint_limits
+    joints = np.clip(grasp.joints + bounds.joint_fraction * (lim[:, 1] - lim[:, 0]) * a[6:], lim[:, 0], lim[:, 1])
+    return Grasp(spec.name, position, rotation, joints)
+
+
+def refiner_features(obs: dict, grasp: Grasp) -> dict[str, np.ndarray]:
+    """{"points": (N_LOCAL_POINTS, 3), "state": (STATE_DIM,)} float32 for one proposal (module doc)."""
+    spec = grasp.spec
+    pts = np.asarray(obs["points"], dtype=np.float64)
+    T = grasp.to_matrix()
+    R, p = T[:3, :3], T[:3, 3]
+    centre = p + R @ np.asarray(hand_centre(spec.name))
+    tree = cKDTree(pts)
+    _, near = tree.query(centre, k=min(N_LOCAL_POINTS, len(pts)))
+    local = ((pts[np.atleast_1d(near)] - centre) @ R) / LENGTH_SCALE  # wrist-frame axes, hand centre origin
+
+    poses = spec.link_poses(T, grasp.joints)
+    hp = hand_points(spec)
+    surface = hp.posed(poses)
+    dist, idx = tree.query(surface)
+    names = np.asarray(hp.link_names)[hp.link_index]
+    fingers = np.zeros((MAX_FINGERS, 5))
+    for k, links in enumerate(list(spec.fingers.values())[:MAX_FINGERS]):
+        mine = np.flatnonzero(np.isin(names, links))
+        if len(mine) == 0:
+            continue
+        j = mine[np.argmin(dist[mine])]
+        gap = (pts[idx[j]] - surface[j]) @ R / LENGTH_SCALE
+        fingers[k] = [*gap, dist[j] / LENGTH_SCALE, 1.0]
+
+    lim = spec.joint_limits
+    joints = np.zeros(MAX_JOINTS)
+    joints[: spec.n_joints] = 2.0 * (grasp.joints - lim[:, 0]) / np.maximum(lim[:, 1] - lim[:, 0], 1e-9) - 1.0
+    onehot = np.eye(len(REFINER_HANDS))[hand_index(spec.name)]
+    depth = points_in_hand_depth_cm(spec, poses, pts)  # cm, ~0-3
+    to_centroid = (pts.mean(0) - centre) @ R / LENGTH_SCALE
+    scale = float(np.asarray(obs["scale"]).reshape(-1)[0]) / LENGTH_SCALE
+    state = np.concatenate([onehot, joints, fingers.reshape(-1), [depth], to_centroid, [scale]])
+    return {"points": local.astype(np.float32), "state": state.astype(np.float32)}

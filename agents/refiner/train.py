@@ -1,0 +1,304 @@
+"""Train a grasp refiner by PPO against physics: one-step episodes through `mg_env.make_vec`.
+
+    python -m agents.refiner.train --bases retrieval cvae --dataset datasets/multigraspset_v0h \
+        --cvae-checkpoint agents/checkpoints/cvae_v0h --hands allegro shadow panda --num-envs 3 \
+        --minutes 60 --out agents/checkpoints/refiner_v0h
+
+One file, arguments at the top (CleanRL style). Each env process holds a `RefineEnv` of one hand
+(env i: hands[i % len(hands)]) that picks one of the base agents per episode. An episode
+is one grasp: the base agent proposes from the observation, the policy samples a residual, the env
+judges the refined grasp. With one step there is nothing to bootstrap: the advantage is
+reward - V(features). Training objects: the library's TRAIN split, minus the objects the base
+agents were fitted on (their proposals there would be copies of training grasps, not the
+transfers they make at test time), `n_objects` of them spread over the categories. The val and
+test splits are never read.
+
+Writes OUT/policy.pt (the refiner), OUT/config.json (every hyper-parameter, data, time),
+OUT/train_log.csv (one row per update), OUT/curve.png and OUT/state.pt (optimiser, step, RNG:
+what `--resume` continues from). Progress bar: success rate and env-steps/s.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from dataclasses import MISSING, asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mg_env.cache import atomic_write_json
+
+from ..base import Agent, make_agent
+from .env import REWARD, RefineEnv, RewardWeights
+from .policy import RefinerPolicy
+
+
+@dataclass
+class Args:
+    out: str = "runs/refiner"
+    dataset: str = "datasets/multigraspset_v0h"  # the base agents' data (retrieval's index, the cvae's training set)
+    bases: list[str] = field(default_factory=lambda: ["retrieval"])  # one picked at random per episode;
+    # NAME or NAME:{json options}, e.g. 'reference:{"shift": 0.02, "axis": 1}' (the tests' spoiled agent)
+    # (retrieval, cvae: deterministic given the object, so their proposals are cached per object)
+    cvae_checkpoint: str = ""  # folder of a trained cvae, when "cvae" is a base
+    hands: list[str] = field(default_factory=lambda: ["allegro", "shadow", "panda"])
+    objects: list[str] = field(default_factory=list)  # train on these instead (tests: one primitive)
+    n_objects: int = 64  # train objects: loading a new object costs ~2 s per process once, so not all 264
+    seed: int = 0
+    # --- PPO (CleanRL's continuous-action defaults unless said) -------------------------------------
+    num_envs: int = 3  # env processes; one per hand by default (2 cores: a third process fills the gaps)
+    num_steps: int = 32  # grasps per env per update: 96 samples per update with 3 envs
+    update_epochs: int = 4
+    num_minibatches: int = 4
+    lr: float = 3e-4
+    clip_coef: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0  # the Gaussian's std is learned; no bonus needed for a bandit of this size
+    max_grad_norm: float = 0.5
+    target_kl: float = 0.05  # stop an update's epochs early beyond this KL (small batches are noisy)
+    # --- reward (env.RewardWeights; --contact 0 --proposal 0 is success only) -----------------------
+    contact: float = REWARD.contact
+    penetration: float = REWARD.penetration
+    proposal: float = REWARD.proposal
+    # --- budget ---------------------------------------------------------------------------------
+    minutes: float = 60.0  # wall clock of the training loop (the issue's budget on this 2-core CPU)
+    total_steps: int = 1_000_000  # env steps, upper bound (minutes usually ends first)
+    checkpoint_every: int = 10  # updates
+    resume: bool = False
+    threads: int = 1  # torch threads of the learner (the env processes use the cores)
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in Args.__dataclass_fields__.values():
+        default = f.default if f.default_factory is MISSING else f.default_factory()
+        name = "--" + f.name.replace("_", "-")
+        if isinstance(default, list):
+            p.add_argument(name, nargs="+", default=default)
+        elif isinstance(default, bool):
+            p.add_argument(name, action="store_true", default=default)
+        else:
+            p.add_argument(name, type=type(default), default=default)
+    return Args(**vars(p.parse_args(argv)))
+
+
+# --- the environments -------------------------------------------------------------------------
+def make_base(spec: str, args: Args) -> Agent:
+    """A base agent from NAME or NAME:{json options}; retrieval reads --dataset, cvae --cvae-checkpoint."""
+    name, _, opts = spec.partition(":")
+    kwargs = json.loads(opts) if opts else {}
+    if name == "retrieval":
+        return make_agent("retrieval", dataset=args.dataset, **kwargs)
+    if name == "cvae":
+        if not args.cvae_checkpoint:
+            raise ValueError("base 'cvae' needs --cvae-checkpoint FOLDER (python -m agents.train_cvae)")
+        return make_agent("cvae", checkpoint=args.cvae_checkpoint, **{"z_scale": 0.0, **kwargs})
+    return make_agent(name, **kwargs)
+
+
+def train_objects(args: Args) -> list[str]:
+    """`n_objects` TRAIN-split library objects the bases were not fitted on, round robin over categories."""
+    if args.objects:
+        return list(args.objects)
+    try:
+        from ...dataset_tools.build import choose_objects  # installed wheel
+        from ...dataset_tools.synth.dataset import load_dataset
+    except ImportError:
+        from dataset_tools.build import choose_objects
+        from dataset_tools.synth.dataset import load_dataset
+    from mg_env.objects import list_objects, split_of
+
+    fitted = {r.object_id for r in load_dataset(args.dataset).grasps}
+    pool = [o for o in choose_objects(len(list_objects()), args.seed, build_order=True)
+            if split_of(o) == "train" and o not in fitted]
+    return sorted(pool[: args.n_objects])
+
+
+class RefineWrapper:
+    """Picklable `make_vec` wrapper: env -> RefineEnv with the bases built inside the worker."""
+
+    def __init__(self, args: Args):
+        self.args = args
+
+    def __call__(self, env):
+        torch.set_num_threads(1)
+        a = self.args
+        weights = RewardWeights(contact=a.contact, penetration=a.penetration, proposal=a.proposal)
+        # the bases are deterministic given (object, instruction): retrieval, the cvae at its z_scale 0
+        return RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True)
+
+
+def make_envs(args: Args, objects: list[str]):
+    import mg_env
+
+    ids = [mg_env.env_id(h) for h in args.hands]
+    return mg_env.make_vec(ids, num_envs=args.num_envs, wrappers=[RefineWrapper(args)], objects=objects, metrics=None)
+
+
+# --- PPO ----------------------------------------------------------------------------------------
+def log_prob(dist, u, mask):
+    return (dist.log_prob(u) * mask).sum(1)
+
+
+def ppo_update(policy, opt, batch: dict, args: Args) -> dict:
+    n = len(batch["reward"])
+    adv = batch["reward"] - batch["value"]
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    mb = max(1, n // args.num_minibatches)
+    stats = {"approx_kl": 0.0, "clipfrac": 0.0, "v_loss": 0.0, "pg_loss": 0.0}
+    for epoch in range(args.update_epochs):
+        perm = torch.randperm(n)
+        kls = []
+        for start in range(0, n, mb):
+            i = perm[start:start + mb]
+            dist, value = policy.distribution(batch["points"][i], batch["state"][i])
+            mask = policy.mask(batch["state"][i])
+            new_lp = log_prob(dist, batch["u"][i], mask)
+            ratio = (new_lp - batch["logp"][i]).exp()
+            pg = torch.max(-adv[i] * ratio, -adv[i] * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+            v_loss = 0.5 * ((value - batch["reward"][i]) ** 2).mean()
+            entropy = (dist.entropy() * mask).sum(1).mean()
+            loss = pg + args.vf_coef * v_loss - args.ent_coef * entropy
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+            opt.step()
+            with torch.no_grad():
+                kls.append(float(((ratio - 1) - (new_lp - batch["logp"][i])).mean()))
+                stats["clipfrac"] = float(((ratio - 1).abs() > args.clip_coef).float().mean())
+            stats.update(v_loss=v_loss.item(), pg_loss=pg.item())
+        stats["approx_kl"] = float(np.mean(kls))
+        if stats["approx_kl"] > args.target_kl:
+            break
+    return stats
+
+
+def to_tensors(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.as_tensor(obs["points"], dtype=torch.float32), torch.as_tensor(obs["state"], dtype=torch.float32)
+
+
+def collect(envs, policy, obs, args: Args):
+    """num_steps vector steps with the stochastic policy; returns (batch, next obs, per-grasp results)."""
+    keys = ("points", "state", "u", "logp", "value", "reward")
+    buf = {k: [] for k in keys}
+    results = []
+    for _ in range(args.num_steps):
+        points, state = to_tensors(obs)
+        with torch.no_grad():
+            dist, value = policy.distribution(points, state)
+            u = dist.sample()
+            logp = log_prob(dist, u, policy.mask(state))
+        action = (torch.tanh(u) * policy.mask(state)).numpy()
+        obs_next, reward, _, _, info = envs.step(action)
+        final = info["final_info"]
+        for e in range(args.num_envs):
+            results.append({"hand": final["hand"][e], "success": bool(final["success"][e]), "reward": float(reward[e])})
+        for k, v in zip(keys, (points, state, u, logp, value, torch.as_tensor(reward, dtype=torch.float32))):
+            buf[k].append(v)
+        obs = obs_next
+    return {k: torch.cat(v) for k, v in buf.items()}, obs, results
+
+
+# --- saving -------------------------------------------------------------------------------------
+def save(out: Path, policy, opt, step: int, update: int, elapsed: float, config: dict) -> None:
+    tmp = out / "state.pt.tmp"
+    torch.save({"policy": policy.state_dict(), "opt": opt.state_dict(), "step": step, "update": update,
+                "elapsed": elapsed, "torch_rng": torch.get_rng_state()}, tmp)
+    os.replace(tmp, out / "state.pt")
+    tmp = out / "policy.pt.tmp"
+    torch.save(policy.state_dict(), tmp)
+    os.replace(tmp, out / "policy.pt")
+    atomic_write_json(out / "config.json", {**config, "env_steps": step, "updates": update, "train_minutes": elapsed / 60})
+
+
+def plot_curve(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(out / "train_log.csv")))
+    if not rows:
+        return
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in [k for k in rows[0] if k.startswith("success_")]:
+        y = np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
+        w = min(10, len(y))  # moving average over 10 updates: one update has ~32 grasps per hand
+        smooth = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode="valid")
+        ax.plot(steps[w - 1:], smooth, label=key.removeprefix("success_"))
+    ax.set_xlabel("env steps (grasps judged)")
+    ax.set_ylabel("success (stochastic policy, train objects)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    from tqdm import tqdm
+
+    args = parse_args(argv)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    objects = train_objects(args)
+    policy = RefinerPolicy()
+    opt = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
+    step, update, elapsed = 0, 0, 0.0
+    if args.resume and (out / "state.pt").exists():
+        st = torch.load(out / "state.pt", weights_only=False)
+        policy.load_state_dict(st["policy"])
+        opt.load_state_dict(st["opt"])
+        step, update, elapsed = st["step"], st["update"], st["elapsed"]
+        torch.set_rng_state(st["torch_rng"])
+    elif (out / "train_log.csv").exists():
+        (out / "train_log.csv").unlink()
+    config = {"args": asdict(args), "objects": objects, "policy_parameters": sum(p.numel() for p in policy.parameters())}
+    envs = make_envs(args, objects)
+    obs, _ = envs.reset(seed=args.seed + 1000 * update)
+    fields = ["update", "env_steps", "minutes", "env_steps_per_s", "reward", "success",
+              *[f"success_{h}" for h in args.hands], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
+    log = open(out / "train_log.csv", "a", newline="")
+    writer = csv.DictWriter(log, fieldnames=fields)
+    if log.tell() == 0:
+        writer.writeheader()
+    bar = tqdm(total=int(args.minutes * 60), initial=int(elapsed), unit="s", desc="refiner PPO")
+    t_start = time.time() - elapsed
+    while time.time() - t_start < args.minutes * 60 and step < args.total_steps:
+        t0 = time.time()
+        batch, obs, results = collect(envs, policy, obs, args)
+        sps = len(results) / (time.time() - t0)
+        stats = ppo_update(policy, opt, batch, args)
+        step += len(results)
+        update += 1
+        row = {"update": update, "env_steps": step, "minutes": round((time.time() - t_start) / 60, 3),
+               "env_steps_per_s": round(sps, 2), "reward": float(np.mean([r["reward"] for r in results])),
+               "success": float(np.mean([r["success"] for r in results])),
+               "std": float(policy.log_std.exp().mean()), **{k: round(v, 5) for k, v in stats.items()}}
+        for h in args.hands:
+            s = [r["success"] for r in results if r["hand"] == h]
+            row[f"success_{h}"] = float(np.mean(s)) if s else ""
+        writer.writerow(row)
+        log.flush()
+        bar.update(int(time.time() - t_start - bar.n))
+        bar.set_postfix(success=f"{row['success']:.2f}", sps=f"{sps:.1f}", steps=step)
+        if update % args.checkpoint_every == 0:
+            save(out, policy, opt, step, update, time.time() - t_start, config)
+            plot_curve(out)
+    bar.close()
+    envs.close()
+    save(out, policy, opt, step, update, time.time() - t_start, config)
+    plot_curve(out)
+    print(json.dumps({"env_steps": step, "updates": update, "minutes": (time.time() - t_start) / 60}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,151 @@
+"""The RL refiner (agents/refiner): bounded valid outputs, training that fixes a spoiled base agent,
+checkpoints that reload, and the env as standard RL libraries use it."""
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+import mg_env
+from agents.base import make_agent
+from agents.refiner.agent import Refined, load_refiner
+from agents.refiner.env import RefineEnv, RewardWeights
+from agents.refiner.features import MAX_DIM, RESIDUAL, STATE_DIM, apply_residual, refiner_features
+from agents.refiner.policy import RefinerPolicy
+from mg_env.reference_grasps import good_grasps
+
+HANDS = ("allegro", "shadow", "panda")
+
+
+@pytest.mark.parametrize("hand", HANDS)
+def test_residual_keeps_a_valid_grasp_within_bounds(hand):
+    obj, g = good_grasps()[hand]
+    spec = g.spec
+    rng = np.random.default_rng(0)
+    lim = spec.joint_limits
+    for _ in range(50):
+        r = rng.uniform(-3, 3, MAX_DIM)  # beyond [-1, 1]: clipped
+        out = apply_residual(g, r)
+        out.validated(strict=True)  # joints within limits, wrist within the workspace
+        local = Rotation.from_rotvec(g.rotation).inv().apply(out.position - g.position)
+        assert np.all(np.abs(local) <= RESIDUAL.position + 1e-9)
+        turn = (Rotation.from_rotvec(g.rotation).inv() * Rotation.from_rotvec(out.rotation)).magnitude()
+        assert turn <= np.sqrt(3) * RESIDUAL.rotation + 1e-9
+        assert np.all(np.abs(out.joints - g.joints) <= RESIDUAL.joint_fraction * (lim[:, 1] - lim[:, 0]) + 1e-9)
+    with pytest.raises(ValueError, match="residual"):
+        apply_residual(g, np.full(spec.grasp_dim, np.nan))
+    with pytest.raises(ValueError, match="residual"):
+        apply_residual(g, np.zeros(3))
+
+
+@pytest.mark.parametrize("hand", HANDS)
+def test_refined_agent_output_is_valid_for_any_policy(hand):
+    """Even a policy with huge weights gives a grasp the env accepts as valid input."""
+    obj, g = good_grasps()[hand]
+    env = gym.make(mg_env.env_id(hand, obj), metrics=None)
+    obs, _ = env.reset(seed=0)
+    policy = RefinerPolicy()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(100.0)
+    agent = Refined(make_agent("reference"), policy)
+    out = agent.act(obs)
+    out.validated(strict=True)
+    f = refiner_features(obs, g)
+    assert f["points"].shape == (256, 3) and f["state"].shape == (STATE_DIM,)
+    assert np.all(np.isfinite(f["state"]))
+
+
+def test_refine_env_spaces_are_equal_across_hands_and_pass_checkers():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    envs = []
+    for hand in ("allegro", "panda"):
+        obj, _ = good_grasps()[hand]
+        envs.append(RefineEnv(gym.make(mg_env.env_id(hand, obj), metrics=None).unwrapped, make_agent("reference")))
+    assert envs[0].observation_space == envs[1].observation_space
+    assert envs[0].action_space == envs[1].action_space
+    check_env(envs[1], skip_render_check=True)
+    sb3_check_env(gym.wrappers.FlattenObservation(envs[1]), warn=True)
+    from mg_env.wrappers import FlatObservation
+
+    flat = FlatObservation(gym.make(mg_env.env_id("panda", "cube_4cm"), metrics=None), n_points=64)
+    obs, _ = flat.reset(seed=0)
+    assert obs.shape == flat.observation_space.shape and flat.observation_space.contains(obs)
+    sb3_check_env(flat, warn=True)
+    with pytest.raises(ValueError, match="n_points"):
+        FlatObservation(gym.make(mg_env.env_id("panda", "cube_4cm")), n_points=0)
+
+
+def test_refine_env_rewards_success_and_penalises_distance():
+    obj, _ = good_grasps()["panda"]
+    env = RefineEnv(gym.make(mg_env.env_id("panda", obj), metrics=None), make_agent("reference"),
+                    reward=RewardWeights(contact=0.0, proposal=0.1))
+    env.reset(seed=0)
+    _, r0, term, _, info = env.step(np.zeros(MAX_DIM))  # the unspoiled reference holds
+    assert info["success"] and term and r0 == pytest.approx(1.0)
+    env.reset(seed=0)
+    a = np.zeros(MAX_DIM)
+    a[1] = 1.0  # 3 cm sideways: the fingers land on the cube
+    _, r1, _, _, info = env.step(a)
+    assert not info["success"] and r1 < 0.0
+    with pytest.raises(ValueError, match="residual"):
+        env.step(np.zeros(5))
+
+
+def test_make_vec_mixes_hands_behind_a_common_wrapper():
+    objs = [good_grasps()[h][0] for h in ("allegro", "panda")]
+    venv = mg_env.make_vec([mg_env.env_id("allegro", objs[0]), mg_env.env_id("panda", objs[1])], num_envs=2,
+                           vectorization_mode="sync", metrics=None,
+                           wrappers=[lambda e: RefineEnv(e, make_agent("reference"))])
+    obs, _ = venv.reset(seed=0)
+    assert obs["state"].shape == (2, STATE_DIM)
+    _, reward, term, _, info = venv.step(np.zeros((2, MAX_DIM), np.float32))
+    assert term.all() and list(info["final_info"]["hand"]) == ["allegro", "panda"]
+    assert info["final_info"]["success"].all()  # both reference grasps hold
+    venv.close()
+
+
+@pytest.mark.slow
+def test_tiny_training_fixes_a_spoiled_base_agent_and_checkpoints_reload(tmp_path):
+    """PPO on the Panda reference grasp shifted 2 cm (rejected by physics) learns to move it back."""
+    from agents.refiner import train
+
+    out = tmp_path / "rf"
+    base = '{"shift": 0.02, "axis": 1}'
+    args = ["--hands", "panda", "--objects", "cube_4cm", "--bases", f"reference:{base}", "--num-envs", "2",
+            "--num-steps", "16", "--total-steps", "1280", "--checkpoint-every", "20", "--out", str(out)]
+    assert train.main(args) == 0
+    rows = list(csv.DictReader(open(out / "train_log.csv")))
+    first = np.mean([float(r["success"]) for r in rows[:5]])
+    last = np.mean([float(r["success"]) for r in rows[-5:]])
+    assert last > first + 0.2, (first, last)
+
+    spoiled = make_agent("reference", shift=0.02, axis=1)
+    env = gym.make(mg_env.env_id("panda", "cube_4cm"), metrics=None)
+    obs, _ = env.reset(seed=0)
+    assert env.step(spoiled.act(obs))[1] == 0.0  # the base alone fails
+    refined = Refined(spoiled, str(out))
+    g = refined.act(obs)
+    true = good_grasps()["panda"][1]
+    assert np.linalg.norm(g.position - true.position) < 0.5 * 0.02  # at least half the shift undone
+    assert env.step(g)[1] == 1.0  # and physics now accepts it
+
+    # the checkpoint reloads to the same outputs; resume continues the step count
+    again = Refined(spoiled, load_refiner(out))
+    assert np.allclose(again.act(obs).to_vector(), g.to_vector())
+    assert train.main(args[:-4] + ["--total-steps", "1344", "--resume", "--out", str(out)]) == 0
+    rows2 = list(csv.DictReader(open(out / "train_log.csv")))
+    assert int(rows2[-1]["env_steps"]) == 1344 and len(rows2) == len(rows) + 2
+
+
+def test_missing_refiner_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="policy.pt"):
+        load_refiner(tmp_path / "nothing")
+    with pytest.raises(ValueError, match="refiner=FOLDER"):
+        Refined(make_agent("reference"), None)
