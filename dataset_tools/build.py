@@ -96,7 +96,7 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
              "n_success": filt.n_success, "n_kept": len(rows), "seed": shard_seed(seed, object_id, hand),
              "acceptance": (len(rows) / filt.n_tested) if filt.n_tested else 0.0,
              "time": {"generate": t_gen, "filter": t_filter, "annotate": t_ann, "total": time.perf_counter() - t0},
-             "params": p}
+             "params": p, "synthesis": gen.report}  # per part: candidates, tested, kept, why none
     write_parquet(base.with_suffix(".parquet"), rows)
     atomic_write_json(base.with_suffix(".json"), stats)  # last: marks the shard finished
     return stats

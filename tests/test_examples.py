@@ -9,7 +9,7 @@ nbclient = pytest.importorskip("nbclient")
 nbformat = pytest.importorskip("nbformat")
 
 EXAMPLES = Path(__file__).parents[1] / "examples"
-NOTEBOOKS = ["quickstart.ipynb", "objects.ipynb", "dataset.ipynb", "evaluation.ipynb"]
+NOTEBOOKS = ["quickstart.ipynb", "objects.ipynb", "dataset.ipynb", "evaluation.ipynb", "refiner.ipynb"]
 CELL_TIMEOUT_S = 120  # a whole notebook should run in under 2 minutes here; no cell may take longer
 
 

@@ -14,7 +14,7 @@ import mg_env
 from agents.base import make_agent
 from agents.refiner.agent import Refined, load_refiner
 from agents.refiner.env import RefineEnv, RewardWeights
-from agents.refiner.features import MAX_DIM, RESIDUAL, STATE_DIM, apply_residual, refiner_features
+from agents.refiner.features import ACTION_DIM, RESIDUAL, STATE_DIM, apply_residual, refiner_features
 from agents.refiner.policy import RefinerPolicy
 from mg_env.reference_grasps import good_grasps
 
@@ -26,18 +26,20 @@ def test_residual_keeps_a_valid_grasp_within_bounds(hand):
     obj, g = good_grasps()[hand]
     spec = g.spec
     rng = np.random.default_rng(0)
-    lim = spec.joint_limits
+    squeeze = np.abs(np.asarray(spec.squeeze))
     for _ in range(50):
-        r = rng.uniform(-3, 3, MAX_DIM)  # beyond [-1, 1]: clipped
+        r = rng.uniform(-3, 3, ACTION_DIM)  # beyond [-1, 1]: clipped
         out = apply_residual(g, r)
         out.validated(strict=True)  # joints within limits, wrist within the workspace
         local = Rotation.from_rotvec(g.rotation).inv().apply(out.position - g.position)
         assert np.all(np.abs(local) <= RESIDUAL.position + 1e-9)
         turn = (Rotation.from_rotvec(g.rotation).inv() * Rotation.from_rotvec(out.rotation)).magnitude()
         assert turn <= np.sqrt(3) * RESIDUAL.rotation + 1e-9
-        assert np.all(np.abs(out.joints - g.joints) <= RESIDUAL.joint_fraction * (lim[:, 1] - lim[:, 0]) + 1e-9)
+        assert np.all(np.abs(out.joints - g.joints) <= RESIDUAL.closure * squeeze + 1e-9)  # along the synergy
+    closed = apply_residual(g, np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    assert np.allclose(closed.joints, spec.closed_pose(g.joints, RESIDUAL.closure))
     with pytest.raises(ValueError, match="residual"):
-        apply_residual(g, np.full(spec.grasp_dim, np.nan))
+        apply_residual(g, np.full(ACTION_DIM, np.nan))
     with pytest.raises(ValueError, match="residual"):
         apply_residual(g, np.zeros(3))
 
@@ -85,12 +87,12 @@ def test_refine_env_spaces_are_equal_across_hands_and_pass_checkers():
 def test_refine_env_rewards_success_and_penalises_distance():
     obj, _ = good_grasps()["panda"]
     env = RefineEnv(gym.make(mg_env.env_id("panda", obj), metrics=None), make_agent("reference"),
-                    reward=RewardWeights(contact=0.0, proposal=0.1))
+                    reward=RewardWeights(contact=0.0, fit=0.0, proposal=0.1))
     env.reset(seed=0)
-    _, r0, term, _, info = env.step(np.zeros(MAX_DIM))  # the unspoiled reference holds
+    _, r0, term, _, info = env.step(np.zeros(ACTION_DIM))  # the unspoiled reference holds
     assert info["success"] and term and r0 == pytest.approx(1.0)
     env.reset(seed=0)
-    a = np.zeros(MAX_DIM)
+    a = np.zeros(ACTION_DIM)
     a[1] = 1.0  # 3 cm sideways: the fingers land on the cube
     _, r1, _, _, info = env.step(a)
     assert not info["success"] and r1 < 0.0
@@ -105,7 +107,7 @@ def test_make_vec_mixes_hands_behind_a_common_wrapper():
                            wrappers=[lambda e: RefineEnv(e, make_agent("reference"))])
     obs, _ = venv.reset(seed=0)
     assert obs["state"].shape == (2, STATE_DIM)
-    _, reward, term, _, info = venv.step(np.zeros((2, MAX_DIM), np.float32))
+    _, reward, term, _, info = venv.step(np.zeros((2, ACTION_DIM), np.float32))
     assert term.all() and list(info["final_info"]["hand"]) == ["allegro", "panda"]
     assert info["final_info"]["success"].all()  # both reference grasps hold
     venv.close()
@@ -119,7 +121,7 @@ def test_tiny_training_fixes_a_spoiled_base_agent_and_checkpoints_reload(tmp_pat
     out = tmp_path / "rf"
     base = '{"shift": 0.02, "axis": 1}'
     args = ["--hands", "panda", "--objects", "cube_4cm", "--bases", f"reference:{base}", "--num-envs", "2",
-            "--num-steps", "16", "--total-steps", "1280", "--checkpoint-every", "20", "--out", str(out)]
+            "--init-std", "0.3", "--num-steps", "16", "--total-steps", "1280", "--checkpoint-every", "20", "--out", str(out)]
     assert train.main(args) == 0
     rows = list(csv.DictReader(open(out / "train_log.csv")))
     first = np.mean([float(r["success"]) for r in rows[:5]])
@@ -149,3 +151,16 @@ def test_missing_refiner_checkpoint_is_a_clear_error(tmp_path):
         load_refiner(tmp_path / "nothing")
     with pytest.raises(ValueError, match="refiner=FOLDER"):
         Refined(make_agent("reference"), None)
+
+
+@pytest.mark.slow
+def test_sb3_example_trains_on_the_wrapped_env():
+    """The Stable-Baselines3 example runs end to end (SB3's PPO on RefineEnv + FlattenObservation)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "examples" / "sb3_refiner.py"
+    out = subprocess.run([sys.executable, str(script), "--steps", "128"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "success" in out.stdout and "before" in out.stdout and "after 128 grasps" in out.stdout

@@ -2,7 +2,7 @@
 
     env = RefineEnv(gym.make("MultiGrasp-Panda-v0", metrics=None), make_agent("retrieval", dataset=D))
     feats, info = env.reset(seed=0)           # features of the base agent's proposal (features.py)
-    feats, reward, terminated, truncated, info = env.step(residual)   # residual in [-1, 1]^MAX_DIM
+    feats, reward, terminated, truncated, info = env.step(residual)   # residual in [-1, 1]^7
 
 On reset the wrapped env picks an object (its own seeded choice among its objects), the base
 agent proposes a grasp from the observation, and the observation becomes the proposal's features.
@@ -23,23 +23,31 @@ from gymnasium import spaces
 from mg_env.grasp import Grasp
 
 from ..base import Agent
-from .features import MAX_DIM, N_LOCAL_POINTS, RESIDUAL, STATE_DIM, ResidualBounds, apply_residual, refiner_features
+from ..fitting import fit_cost
+from .features import ACTION_DIM, N_LOCAL_POINTS, RESIDUAL, STATE_DIM, ResidualBounds, apply_residual, refiner_features
 
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """reward = success + contact * (fingers touching / fingers) - penetration * initial depth (cm)
-    - proposal * mean(residual^2). Only `success` is the env's verdict; the rest are hints."""
+    """reward = success + contact * (fingers touching / fingers) - fit * fit_cost (agents.fitting: mean
+    finger gap to the observed cloud in cm + 10 x cloud penetration beyond 2 mm) - penetration *
+    initial depth in physics (cm) - proposal * mean(residual^2). Only `success` is the env's verdict;
+    the rest are hints."""
 
     success: float = 1.0  # the env's reward: the grasp holds against the loads
     contact: float = 0.1  # dense hint while holds are rare (~10 % of retrieval's proposals): fingers that
     # touch after closing are a step towards a hold; 0.1 keeps a full-contact failure well below a success
+    # Dense geometric hint: retrieval's proposals mostly fail with fingers short of the surface ("no hand
+    # link touches": 10 of 30 Allegro, 18 of 30 Panda proposals on train objects) or too deep; the
+    # fit cost says by how much. 0.05: a 2 cm mean gap costs 0.1, like a full-contact bonus. Without it
+    # (success + contact only) 12 K grasps of PPO left train success flat at ~2.5 %.
+    fit: float = 0.05
     penetration: float = 0.0  # per cm of initial penetration; off by default: the env already fails > 3 mm
     proposal: float = 0.05  # stay near the proposal (its part, its CD); a full-bound residual costs 0.05
 
-    def reward(self, info: dict, residual: np.ndarray, n_fingers: int) -> float:
+    def reward(self, info: dict, residual: np.ndarray, n_fingers: int, fit_cost: float = 0.0) -> float:
         touching = len(info.get("fingers_in_contact", ())) / max(n_fingers, 1)
-        return float(self.success * float(info["success"]) + self.contact * touching
+        return float(self.success * float(info["success"]) + self.contact * touching - self.fit * fit_cost
                      - self.penetration * 100.0 * float(info.get("max_penetration", 0.0))
                      - self.proposal * float(np.mean(np.square(residual))))
 
@@ -50,7 +58,7 @@ REWARD = RewardWeights()
 Proposer = Agent | Callable[[dict], Grasp]
 
 
-class RefineEnv(gym.Wrapper):
+class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """See the module docstring. `proposer`: an `Agent` (re-seeded every episode from the env's
     random stream), any callable obs -> Grasp, or a list of them (one picked per episode).
     `deterministic=True` says the proposers' grasp depends only on (object, instruction), as
@@ -59,23 +67,27 @@ class RefineEnv(gym.Wrapper):
 
     def __init__(self, env: gym.Env, proposer: Proposer | list[Proposer], reward: RewardWeights = REWARD,
                  bounds: ResidualBounds = RESIDUAL, deterministic: bool = False):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, proposer=proposer, reward=reward, bounds=bounds,
+                                                 deterministic=deterministic)  # env checkers re-create it
+        gym.Wrapper.__init__(self, env)
         self.proposers = list(proposer) if isinstance(proposer, (list, tuple)) else [proposer]
         self.weights, self.bounds, self.deterministic = reward, bounds, deterministic
         self._cache: dict = {}
+        self._k = 0  # which proposer made the current proposal
         self.spec_hand = env.unwrapped.spec_hand
         self.observation_space = spaces.Dict({
             "points": spaces.Box(-np.inf, np.inf, (N_LOCAL_POINTS, 3), np.float32),
             "state": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
         })
-        self.action_space = spaces.Box(-1.0, 1.0, (MAX_DIM,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.proposal: Grasp | None = None
         self._features = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         rng = self.env.unwrapped.np_random
-        k = int(rng.integers(len(self.proposers)))
+        self._points = np.asarray(obs["points"])
+        k = self._k = int(rng.integers(len(self.proposers)))
         key = (k, obs["object"], obs["instruction"])
         if self.deterministic and key in self._cache:
             self.proposal, self._features = self._cache[key]
@@ -95,15 +107,15 @@ class RefineEnv(gym.Wrapper):
         if self.proposal is None:
             raise RuntimeError("call reset() before step()")
         residual = np.asarray(action, dtype=np.float64).reshape(-1)
-        if residual.shape != (MAX_DIM,):
-            raise ValueError(f"action: a residual of {MAX_DIM} values in [-1, 1], got shape {residual.shape}")
+        if residual.shape != (ACTION_DIM,):
+            raise ValueError(f"action: a residual of {ACTION_DIM} values in [-1, 1], got shape {residual.shape}")
         grasp = apply_residual(self.proposal, residual, self.bounds)
         _, _, _, _, full = self.env.step(grasp)
-        used = residual[: self.spec_hand.grasp_dim]
-        reward = self.weights.reward(full, np.clip(used, -1, 1), len(self.spec_hand.fingers))
+        cost = fit_cost(grasp, self._points) if self.weights.fit else 0.0
+        reward = self.weights.reward(full, np.clip(residual, -1, 1), len(self.spec_hand.fingers), cost)
         # a slim info: equal keys and shapes for every hand, so mixed-hand vector envs can stack it
         info = {"success": bool(full["success"]), "failure": full["failure"], "object": full["object"],
-                "hand": self.spec_hand.name, "n_fingers_touching": len(full.get("fingers_in_contact", ())),
+                "hand": self.spec_hand.name, "proposer": self._k, "n_fingers_touching": len(full.get("fingers_in_contact", ())),
                 "max_penetration": float(full.get("max_penetration", 0.0))}
         return self._copy(), reward, True, False, info
 

@@ -7,9 +7,14 @@ would have to close), plus the proposal's joints, its penetration into the obser
 object's size. Everything comes from the env observation and the proposal: never the mesh, never
 the physics.
 
-Its output is a residual in [-1, 1] per grasp dimension, scaled by `RESIDUAL` and applied in the
-proposed wrist frame (`apply_residual`), so the refined grasp is always valid: within the residual
-bounds of the proposal, joints within their limits, wrist within the env's workspace.
+Its output is a residual of ACTION_DIM = 7 numbers in [-1, 1], the same for every hand: a wrist move
+(3) and turn (3) in the proposed wrist frame, and one closure along the hand's closing synergy
+(`HandSpec.squeeze`, the direction the env squeezes in). Scaled by `RESIDUAL` and applied by
+`apply_residual`, so the refined grasp is always valid: within the residual bounds of the proposal,
+joints within their limits, wrist within the env's workspace. Why not one residual per joint: with
+22 independent joint perturbations, PPO's exploration noise alone broke most proposals that held
+(train success of retrieval's proposals ~5 % under the policy's noise against ~15 % without), and
+12 K grasps of training did not raise it (run logged in docs/refiner.md).
 """
 from __future__ import annotations
 
@@ -30,7 +35,7 @@ from ..common import hand_centre
 REFINER_HANDS = ("allegro", "shadow", "panda")
 MAX_FINGERS = 5  # Shadow's five; Allegro has 4, the Panda 2 (the rest is masked)
 MAX_JOINTS = 22  # Shadow's 22 grasp joints; Allegro 16, Panda 1
-MAX_DIM = 6 + MAX_JOINTS  # residual length (the vector env's action): wrist 6 + joints, padded
+ACTION_DIM = 7  # residual length (the vector env's action): wrist move 3 + turn 3 + closure 1
 N_LOCAL_POINTS = 256  # object points nearest the hand centre: a max-pooled PointNet is stable by a few hundred
 LENGTH_SCALE = 0.1  # m: wrist-frame coordinates are divided by this (hand-sized, so features are O(1))
 STATE_DIM = len(REFINER_HANDS) + MAX_JOINTS + 5 * MAX_FINGERS + 1 + 3 + 1
@@ -43,7 +48,7 @@ class ResidualBounds:
     position: float = 0.03  # m per wrist-frame axis: a 2 cm misplacement plus margin; beyond ~3 cm the
     # fingers no longer reach the surface the proposal aimed at (agents.fitting.BACKOFF_MAX): another grasp
     rotation: float = 0.25  # rad per wrist-frame axis (14 deg): re-aims the approach without leaving the part
-    joint_fraction: float = 0.2  # of each joint's range (Allegro ~0.3 rad; Panda width 1.6 cm)
+    closure: float = 0.3  # along HandSpec.squeeze: 0.3 rad per finger joint (twice the env's squeeze), 3 cm of Panda width
 
 
 RESIDUAL = ResidualBounds()
@@ -57,17 +62,18 @@ def hand_index(hand: str) -> int:
 
 
 def apply_residual(grasp: Grasp, residual: np.ndarray, bounds: ResidualBounds = RESIDUAL) -> Grasp:
-    """`grasp` corrected by `residual` (values in [-1, 1], clipped; length >= its grasp_dim, extra
-    entries ignored): wrist moved and turned in its own frame, joints moved, all within bounds."""
+    """`grasp` corrected by `residual` (ACTION_DIM values in [-1, 1], clipped): wrist moved and turned
+    in its own frame, fingers closed (> 0) or opened along the squeeze synergy, all within bounds."""
     spec = grasp.spec
-    a = np.clip(np.asarray(residual, dtype=np.float64).reshape(-1)[: spec.grasp_dim], -1.0, 1.0)
-    if len(a) < spec.grasp_dim or not np.all(np.isfinite(a)):
-        raise ValueError(f"residual: need {spec.grasp_dim} finite values for the {spec.name}, got {len(a)}")
+    a = np.asarray(residual, dtype=np.float64).reshape(-1)
+    if a.shape != (ACTION_DIM,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"residual: need {ACTION_DIM} finite values (wrist move 3, turn 3, closure 1), "
+                         f"got shape {a.shape}")
+    a = np.clip(a, -1.0, 1.0)
     R = Rotation.from_rotvec(grasp.rotation)
     position = np.clip(grasp.position + R.apply(bounds.position * a[:3]), -POSITION_LIMIT, POSITION_LIMIT)
     rotation = (R * Rotation.from_rotvec(bounds.rotation * a[3:6])).as_rotvec()  # norm <= pi
-    lim = spec.joint_limits
-    joints = np.clip(grasp.joints + bounds.joint_fraction * (lim[:, 1] - lim[:, 0]) * a[6:], lim[:, 0], lim[:, 1])
+    joints = spec.closed_pose(grasp.joints, bounds.closure * a[6])  # clipped to the joint limits
     return Grasp(spec.name, position, rotation, joints)
 
 

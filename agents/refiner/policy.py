@@ -3,8 +3,8 @@
 A small PointNet over the hand-centred object points, joined with the state vector
 (features.refiner_features), then a shared MLP with one residual head per hand and a value head.
 The residual is `tanh(u)` of a Gaussian sample u, so it is bounded by construction; PPO's ratio
-uses the log-density of u (the tanh Jacobian cancels in the ratio). Heads start near zero: an
-untrained refiner returns its base agent's grasp.
+uses the log-density of u (the tanh Jacobian cancels in the ratio). The residual heads start at
+zero: an untrained refiner returns its base agent's grasp.
 """
 from __future__ import annotations
 
@@ -13,28 +13,27 @@ import math
 import torch
 from torch import nn
 
-from mg_env.hands import get_hand
-
-from .features import MAX_DIM, REFINER_HANDS, STATE_DIM
+from .features import ACTION_DIM, REFINER_HANDS, STATE_DIM
 
 POINT_WIDTH = 128  # PointNet feature: enough for the local surface under a hand (~256 points)
 WIDTH = 256  # MLP width: ~0.15 M parameters, trains at thousands of samples per second on one core
-INIT_STD = 0.3  # exploration std of u at the start: tanh(0.3) ~ 0.3 of the bound (~1 cm, ~4 deg)
-HEAD_INIT = 0.01  # small initial residual heads: the refiner starts as the identity
+# Exploration std of u at the start: 0.1 of the bound (3 mm, 1.4 deg, 2 % of a joint's range). Grasps
+# are fragile: at 0.3 (9 mm, 4 deg) the sampled residuals broke nearly every proposal that held (train
+# success of retrieval's proposals fell from ~15 % to ~1 %) and PPO had no successes to learn from.
+INIT_STD = 0.1
 
 
 class RefinerPolicy(nn.Module):
-    def __init__(self):
+    def __init__(self, init_std: float = INIT_STD):
         super().__init__()
-        self.dims = [get_hand(h).grasp_dim for h in REFINER_HANDS]  # per hand index of the features
         self.point_net = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, POINT_WIDTH), nn.ReLU(),
                                        nn.Linear(POINT_WIDTH, POINT_WIDTH))
         self.trunk = nn.Sequential(nn.Linear(POINT_WIDTH + STATE_DIM, WIDTH), nn.ReLU(),
                                    nn.Linear(WIDTH, WIDTH), nn.ReLU())
-        self.mean = nn.Linear(WIDTH, len(REFINER_HANDS) * MAX_DIM)  # one MAX_DIM block per hand
-        nn.init.normal_(self.mean.weight, std=HEAD_INIT)
+        self.mean = nn.Linear(WIDTH, len(REFINER_HANDS) * ACTION_DIM)  # one block per hand
+        nn.init.zeros_(self.mean.weight)  # the untrained refiner is the identity (its gradient is not zero)
         nn.init.zeros_(self.mean.bias)
-        self.log_std = nn.Parameter(torch.full((len(REFINER_HANDS), MAX_DIM), math.log(INIT_STD)))
+        self.log_std = nn.Parameter(torch.full((len(REFINER_HANDS), ACTION_DIM), math.log(init_std)))
         self.value = nn.Linear(WIDTH, 1)
 
     def forward(self, points: torch.Tensor, state: torch.Tensor):
@@ -42,14 +41,8 @@ class RefinerPolicy(nn.Module):
         h = self.point_net(points).max(dim=1).values
         z = self.trunk(torch.cat([h, state], dim=1))
         hand = state[:, : len(REFINER_HANDS)].argmax(dim=1)
-        mean = self.mean(z).view(-1, len(REFINER_HANDS), MAX_DIM)[torch.arange(len(z)), hand]
+        mean = self.mean(z).view(-1, len(REFINER_HANDS), ACTION_DIM)[torch.arange(len(z)), hand]
         return mean, self.log_std[hand].expand_as(mean), self.value(z).squeeze(1)
-
-    def mask(self, state: torch.Tensor) -> torch.Tensor:
-        """(batch, MAX_DIM) 1 for the dims of each row's hand, 0 for padding."""
-        hand = state[:, : len(REFINER_HANDS)].argmax(dim=1)
-        dims = torch.tensor(self.dims, device=state.device)[hand]
-        return (torch.arange(MAX_DIM, device=state.device)[None] < dims[:, None]).float()
 
     def distribution(self, points, state):
         mean, log_std, value = self(points, state)
@@ -59,4 +52,4 @@ class RefinerPolicy(nn.Module):
     def residual(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The deterministic residual (tanh of the mean) in [-1, 1]: what the refined agent applies."""
         mean, _, _ = self(points, state)
-        return torch.tanh(mean) * self.mask(state)
+        return torch.tanh(mean)

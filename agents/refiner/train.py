@@ -50,6 +50,7 @@ class Args:
     n_objects: int = 64  # train objects: loading a new object costs ~2 s per process once, so not all 264
     seed: int = 0
     # --- PPO (CleanRL's continuous-action defaults unless said) -------------------------------------
+    init_std: float = 0.1  # exploration std of the residual's pre-tanh u at the start (policy.INIT_STD's reason)
     num_envs: int = 3  # env processes; one per hand by default (2 cores: a third process fills the gaps)
     num_steps: int = 32  # grasps per env per update: 96 samples per update with 3 envs
     update_epochs: int = 4
@@ -60,8 +61,9 @@ class Args:
     ent_coef: float = 0.0  # the Gaussian's std is learned; no bonus needed for a bandit of this size
     max_grad_norm: float = 0.5
     target_kl: float = 0.05  # stop an update's epochs early beyond this KL (small batches are noisy)
-    # --- reward (env.RewardWeights; --contact 0 --proposal 0 is success only) -----------------------
+    # --- reward (env.RewardWeights; --contact 0 --fit 0 --proposal 0 is success only) ---------------
     contact: float = REWARD.contact
+    fit: float = REWARD.fit
     penetration: float = REWARD.penetration
     proposal: float = REWARD.proposal
     # --- budget ---------------------------------------------------------------------------------
@@ -127,7 +129,7 @@ class RefineWrapper:
     def __call__(self, env):
         torch.set_num_threads(1)
         a = self.args
-        weights = RewardWeights(contact=a.contact, penetration=a.penetration, proposal=a.proposal)
+        weights = RewardWeights(contact=a.contact, fit=a.fit, penetration=a.penetration, proposal=a.proposal)
         # the bases are deterministic given (object, instruction): retrieval, the cvae at its z_scale 0
         return RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True)
 
@@ -140,8 +142,8 @@ def make_envs(args: Args, objects: list[str]):
 
 
 # --- PPO ----------------------------------------------------------------------------------------
-def log_prob(dist, u, mask):
-    return (dist.log_prob(u) * mask).sum(1)
+def log_prob(dist, u):
+    return dist.log_prob(u).sum(1)
 
 
 def ppo_update(policy, opt, batch: dict, args: Args) -> dict:
@@ -156,12 +158,11 @@ def ppo_update(policy, opt, batch: dict, args: Args) -> dict:
         for start in range(0, n, mb):
             i = perm[start:start + mb]
             dist, value = policy.distribution(batch["points"][i], batch["state"][i])
-            mask = policy.mask(batch["state"][i])
-            new_lp = log_prob(dist, batch["u"][i], mask)
+            new_lp = log_prob(dist, batch["u"][i])
             ratio = (new_lp - batch["logp"][i]).exp()
             pg = torch.max(-adv[i] * ratio, -adv[i] * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
             v_loss = 0.5 * ((value - batch["reward"][i]) ** 2).mean()
-            entropy = (dist.entropy() * mask).sum(1).mean()
+            entropy = dist.entropy().sum(1).mean()
             loss = pg + args.vf_coef * v_loss - args.ent_coef * entropy
             opt.zero_grad()
             loss.backward()
@@ -191,12 +192,13 @@ def collect(envs, policy, obs, args: Args):
         with torch.no_grad():
             dist, value = policy.distribution(points, state)
             u = dist.sample()
-            logp = log_prob(dist, u, policy.mask(state))
-        action = (torch.tanh(u) * policy.mask(state)).numpy()
+            logp = log_prob(dist, u)
+        action = torch.tanh(u).numpy()
         obs_next, reward, _, _, info = envs.step(action)
         final = info["final_info"]
         for e in range(args.num_envs):
-            results.append({"hand": final["hand"][e], "success": bool(final["success"][e]), "reward": float(reward[e])})
+            results.append({"hand": final["hand"][e], "base": args.bases[int(final["proposer"][e])],
+                            "success": bool(final["success"][e]), "reward": float(reward[e])})
         for k, v in zip(keys, (points, state, u, logp, value, torch.as_tensor(reward, dtype=torch.float32))):
             buf[k].append(v)
         obs = obs_next
@@ -228,7 +230,7 @@ def plot_curve(out: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for key in [k for k in rows[0] if k.startswith("success_")]:
         y = np.array([float(r[key]) if r[key] != "" else np.nan for r in rows])
-        w = min(10, len(y))  # moving average over 10 updates: one update has ~32 grasps per hand
+        w = min(50, len(y))  # moving average over 50 updates: ~1,600 grasps per hand, +-0.7 points at 8 %
         smooth = np.convolve(np.nan_to_num(y), np.ones(w) / w, mode="valid")
         ax.plot(steps[w - 1:], smooth, label=key.removeprefix("success_"))
     ax.set_xlabel("env steps (grasps judged)")
@@ -249,7 +251,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     objects = train_objects(args)
-    policy = RefinerPolicy()
+    policy = RefinerPolicy(init_std=args.init_std)
     opt = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
     step, update, elapsed = 0, 0, 0.0
     if args.resume and (out / "state.pt").exists():
@@ -264,7 +266,7 @@ def main(argv=None) -> int:
     envs = make_envs(args, objects)
     obs, _ = envs.reset(seed=args.seed + 1000 * update)
     fields = ["update", "env_steps", "minutes", "env_steps_per_s", "reward", "success",
-              *[f"success_{h}" for h in args.hands], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
+              *[f"success_{h}" for h in args.hands], *[f"success_{b.partition(':')[0]}" for b in args.bases], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
     log = open(out / "train_log.csv", "a", newline="")
     writer = csv.DictWriter(log, fieldnames=fields)
     if log.tell() == 0:
@@ -282,9 +284,9 @@ def main(argv=None) -> int:
                "env_steps_per_s": round(sps, 2), "reward": float(np.mean([r["reward"] for r in results])),
                "success": float(np.mean([r["success"] for r in results])),
                "std": float(policy.log_std.exp().mean()), **{k: round(v, 5) for k, v in stats.items()}}
-        for h in args.hands:
-            s = [r["success"] for r in results if r["hand"] == h]
-            row[f"success_{h}"] = float(np.mean(s)) if s else ""
+        for key, group in [("hand", h) for h in args.hands] + [("base", b) for b in args.bases]:
+            s = [r["success"] for r in results if r[key] == group]
+            row[f"success_{group.partition(':')[0]}"] = float(np.mean(s)) if s else ""
         writer.writerow(row)
         log.flush()
         bar.update(int(time.time() - t_start - bar.n))

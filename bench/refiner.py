@@ -1,0 +1,100 @@
+"""Throughput of the refiner's PPO loop against the env it drives: env-steps/s of the training loop
+(agents/refiner/train.py's `collect`, 2 env processes) vs 2 x (1 / median env.step) of one env.
+
+    python bench/refiner.py [--hands panda allegro] [--objects 8] [--updates 6] [--out bench/results/refiner.json]
+
+The reference is the raw `env.step(grasp)` of the same hand on the same objects (metrics off, as in
+training), timed in this process on the base agent's proposals. The loop is timed after a warm-up
+pass in which every env process has loaded every object and cached its proposals (a one-time
+cost of ~2 s per new object, reported separately). Wall times: run it on an otherwise idle machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def median_step(hand: str, objects: list[str], args) -> float:
+    import gymnasium as gym
+
+    import mg_env
+    from agents.refiner.train import make_base
+
+    env = gym.make(mg_env.env_id(hand), objects=objects, metrics=None)
+    base = make_base("retrieval", args)
+    times = []
+    for rep in range(2):
+        for o in objects:
+            obs, _ = env.reset(options={"object": o})
+            g = base.act(obs)
+            t = time.perf_counter()
+            env.step(g)
+            times.append(time.perf_counter() - t)
+    env.close()
+    return float(np.median(times))
+
+
+def loop_rate(hand: str, objects: list[str], args, updates: int) -> tuple[float, float]:
+    import torch
+
+    from agents.refiner.policy import RefinerPolicy
+    from agents.refiner.train import collect, make_envs
+
+    args.hands, args.num_envs = [hand], 2
+    t = time.perf_counter()
+    envs = make_envs(args, objects)
+    obs, _ = envs.reset(seed=0)
+    policy = RefinerPolicy()
+    torch.set_num_threads(1)
+    for _ in range(max(2, 2 * len(objects) // args.num_steps + 1)):  # warm-up: every object seen by both
+        _, obs, _ = collect(envs, policy, obs, args)
+    warm = time.perf_counter() - t
+    t = time.perf_counter()
+    n = 0
+    for _ in range(updates):
+        _, obs, results = collect(envs, policy, obs, args)
+        n += len(results)
+    rate = n / (time.perf_counter() - t)
+    envs.close()
+    return rate, warm
+
+
+def main(argv=None) -> int:
+    from agents.refiner.train import Args, train_objects
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--hands", nargs="+", default=["panda", "allegro"])
+    ap.add_argument("--objects", type=int, default=8)
+    ap.add_argument("--updates", type=int, default=6, help="timed updates of 2 x 32 grasps each")
+    ap.add_argument("--out", default="bench/results/refiner.json")
+    a = ap.parse_args(argv)
+    args = Args(n_objects=a.objects)
+    objects = train_objects(args)
+    res = {"command": "python bench/refiner.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+           "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
+           "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+           "objects": objects, "hands": {}}
+    for hand in a.hands:
+        step = median_step(hand, objects, args)
+        rate, warm = loop_rate(hand, objects, args, a.updates)
+        ideal = 2.0 / step
+        res["hands"][hand] = {"median_env_step_s": step, "ideal_steps_per_s": ideal, "loop_steps_per_s": rate,
+                              "ratio": rate / ideal, "warmup_s": warm}
+        print(f"{hand}: median env.step {1000 * step:.1f} ms -> ideal {ideal:.1f} steps/s with 2 envs; "
+              f"PPO loop {rate:.1f} steps/s = {100 * rate / ideal:.0f} % (warm-up {warm:.0f} s)")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
