@@ -142,3 +142,29 @@ def test_cli_runs_panda_shard(tmp_path):
     assert B.main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "1", "--out", str(out)]) == 0
     rows = read_rows(out / "grasps.parquet")
     assert len(rows) == 1 and rows[0]["split"] == "train" and rows[0]["hand"] == "panda"
+
+
+def test_datasets_load_by_name_and_regenerate_their_conversations(tmp_path, monkeypatch):
+    """A shipped dataset may leave conversations.jsonl out of git: loading it by name regenerates the
+    file from the grasps and the build seed, with the checksum the manifest recorded."""
+    import shutil
+
+    from dataset_tools.synth.dataset import file_digest, load_dataset
+
+    src = Path(__file__).parents[1] / "datasets" / "multigraspset_v0h"
+    dst = tmp_path / "multigraspset_v0h"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("shards", ".lock"))
+    (dst / "conversations.jsonl").unlink()
+    monkeypatch.setenv("MG_ENV_DATASETS", str(tmp_path))
+    ds = load_dataset("multigraspset_v0h")
+    assert ds.root == dst and len(ds.conversations) == ds.manifest["counts"]["conversations"]
+    assert file_digest(dst / "conversations.jsonl") == file_digest(src / "conversations.jsonl")
+    with pytest.raises(FileNotFoundError, match="no dataset 'no_such_set'"):
+        load_dataset("no_such_set")
+    # a build in progress says how far it is
+    part = tmp_path / "partial"
+    (part / "shards").mkdir(parents=True)
+    (part / "build.json").write_text(json.dumps({"objects": ["cube_4cm", "sphere_6cm"], "hands": ["panda"]}))
+    (part / "shards" / "cube_4cm__panda.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="1 of 2 shards finished"):
+        load_dataset("partial")

@@ -250,7 +250,13 @@ def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspData
     if (root / MANIFEST).exists() and (root / "grasps.parquet").exists() and not (root / "conversations.jsonl").exists():
         regenerate_conversations(root, json.loads((root / MANIFEST).read_text()))
     if not (root / "grasps.parquet").exists():
-        raise FileNotFoundError(f"{root} has no grasps.parquet: not a finished dataset (run dataset_tools.build)")
+        progress = ""
+        if (root / BUILD_FILE).exists():  # a build in progress: say how far it is and how to go on
+            b = json.loads((root / BUILD_FILE).read_text())
+            done = len(list((root / "shards").glob("*.json"))) if (root / "shards").is_dir() else 0
+            progress = (f": {done} of {len(b['objects']) * len(b['hands'])} shards finished; continue it with "
+                        f"python -m dataset_tools.build --out {root} and the parameters of its build.json")
+        raise FileNotFoundError(f"{root} has no grasps.parquet: not a finished dataset{progress or ' (run dataset_tools.build)'}")
     manifest = check_manifest(root)
     grasps = []
     for r in read_rows(root / "grasps.parquet"):
