@@ -4,7 +4,10 @@
     python bench/refiner.py [--hands panda allegro] [--objects 8] [--updates 6] [--out bench/results/refiner.json]
 
 The reference is the raw `env.step(grasp)` of the same hand on the same objects (metrics off, as in
-training), timed in this process on the base agent's proposals. The loop is timed after a warm-up
+training), timed in this process on the base agent's proposals with the policy's initial exploration
+noise. Trial times are heavy-tailed (a trial stops at its first failed check: 5 ms to 100 ms), and a
+lock-step vector env waits for the slower of its trials, so the file also reports the lock-step
+bound 2 / E[max(t1, t2)] estimated from the same timings. The loop is timed after a warm-up
 pass in which every env process has loaded every object and cached its proposals (a one-time
 cost of ~2 s per new object, reported separately). Wall times: run it on an otherwise idle machine.
 """
@@ -23,24 +26,27 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def median_step(hand: str, objects: list[str], args) -> float:
+def step_times(hand: str, objects: list[str], args) -> np.ndarray:
     import gymnasium as gym
 
     import mg_env
     from agents.refiner.train import make_base
 
+    from agents.refiner.features import apply_residual
+
     env = gym.make(mg_env.env_id(hand), objects=objects, metrics=None)
     base = make_base("retrieval", args)
+    rng = np.random.default_rng(0)
     times = []
-    for rep in range(2):
+    for rep in range(4):  # the proposals with the policy's initial exploration noise, as in training
         for o in objects:
             obs, _ = env.reset(options={"object": o})
-            g = base.act(obs)
+            g = apply_residual(base.act(obs), np.tanh(rng.normal(0.0, args.init_std, 7)))
             t = time.perf_counter()
             env.step(g)
             times.append(time.perf_counter() - t)
     env.close()
-    return float(np.median(times))
+    return np.asarray(times)
 
 
 def loop_rate(hand: str, objects: list[str], args, updates: int) -> tuple[float, float]:
@@ -84,13 +90,20 @@ def main(argv=None) -> int:
            "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
            "objects": objects, "hands": {}}
     for hand in a.hands:
-        step = median_step(hand, objects, args)
+        times = step_times(hand, objects, args)
+        step = float(np.median(times))
         rate, warm = loop_rate(hand, objects, args, a.updates)
         ideal = 2.0 / step
-        res["hands"][hand] = {"median_env_step_s": step, "ideal_steps_per_s": ideal, "loop_steps_per_s": rate,
-                              "ratio": rate / ideal, "warmup_s": warm}
-        print(f"{hand}: median env.step {1000 * step:.1f} ms -> ideal {ideal:.1f} steps/s with 2 envs; "
-              f"PPO loop {rate:.1f} steps/s = {100 * rate / ideal:.0f} % (warm-up {warm:.0f} s)")
+        # a lock-step vector env waits for the slower of its two trials: its best rate is 2 / E[max(t1, t2)]
+        pairs = np.random.default_rng(1).choice(times, size=(10000, 2))
+        lockstep = 2.0 / float(pairs.max(1).mean())
+        res["hands"][hand] = {"median_env_step_s": step, "mean_env_step_s": float(times.mean()),
+                              "ideal_steps_per_s": ideal, "lockstep_bound_steps_per_s": lockstep,
+                              "loop_steps_per_s": rate, "ratio": rate / ideal, "ratio_to_lockstep_bound": rate / lockstep,
+                              "warmup_s": warm}
+        print(f"{hand}: median env.step {1000 * step:.1f} ms (mean {1000 * times.mean():.1f}) -> ideal {ideal:.1f} "
+              f"steps/s with 2 envs, lock-step bound {lockstep:.1f}; PPO loop {rate:.1f} steps/s = "
+              f"{100 * rate / ideal:.0f} % of ideal, {100 * rate / lockstep:.0f} % of the bound (warm-up {warm:.0f} s)")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
     return 0

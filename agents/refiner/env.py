@@ -19,6 +19,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from scipy.spatial import cKDTree
 
 from mg_env.grasp import Grasp
 
@@ -53,6 +54,7 @@ class RewardWeights:
 
 
 REWARD = RewardWeights()
+FIT_POINTS = 2048
 
 
 Proposer = Agent | Callable[[dict], Grasp]
@@ -74,6 +76,7 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.weights, self.bounds, self.deterministic = reward, bounds, deterministic
         self._cache: dict = {}
         self._k = 0  # which proposer made the current proposal
+        self._clouds: dict = {}
         self.spec_hand = env.unwrapped.spec_hand
         self.observation_space = spaces.Dict({
             "points": spaces.Box(-np.inf, np.inf, (N_LOCAL_POINTS, 3), np.float32),
@@ -86,7 +89,7 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         rng = self.env.unwrapped.np_random
-        self._points = np.asarray(obs["points"])
+        self._fit_cloud = self._cloud(obs)
         k = self._k = int(rng.integers(len(self.proposers)))
         key = (k, obs["object"], obs["instruction"])
         if self.deterministic and key in self._cache:
@@ -111,13 +114,23 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"action: a residual of {ACTION_DIM} values in [-1, 1], got shape {residual.shape}")
         grasp = apply_residual(self.proposal, residual, self.bounds)
         _, _, _, _, full = self.env.step(grasp)
-        cost = fit_cost(grasp, self._points) if self.weights.fit else 0.0
+        cost = fit_cost(grasp, *self._fit_cloud) if self.weights.fit else 0.0
         reward = self.weights.reward(full, np.clip(residual, -1, 1), len(self.spec_hand.fingers), cost)
         # a slim info: equal keys and shapes for every hand, so mixed-hand vector envs can stack it
         info = {"success": bool(full["success"]), "failure": full["failure"], "object": full["object"],
                 "hand": self.spec_hand.name, "proposer": self._k, "n_fingers_touching": len(full.get("fingers_in_contact", ())),
                 "max_penetration": float(full.get("max_penetration", 0.0))}
         return self._copy(), reward, True, False, info
+
+    def _cloud(self, obs: dict):
+        """(points, kd-tree) for the fit-cost hint: FIT_POINTS of the cloud (~3 mm apart on a 10 cm object,
+        fine enough for a shaping term, 4x cheaper than all 8192), built once per object."""
+        key = obs["object"]
+        if key not in self._clouds:
+            pts = np.asarray(obs["points"], np.float64)
+            pts = pts[np.linspace(0, len(pts) - 1, min(FIT_POINTS, len(pts))).astype(int)]
+            self._clouds[key] = (pts, cKDTree(pts))
+        return self._clouds[key]
 
     def _copy(self) -> dict:
         return {k: v.copy() for k, v in self._features.items()}
