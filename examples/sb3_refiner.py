@@ -1,6 +1,6 @@
 """Stable-Baselines3 on a MultiGrasp env: PPO learns to fix a spoiled grasp, judged by physics.
 
-    python examples/sb3_refiner.py [--steps 1500] [--shift 0.02]
+    python examples/sb3_refiner.py [--steps 3000] [--shift 0.02]
 
 The base agent is the Panda's reference grasp of cube_4cm moved 2 cm sideways along the wrist's y
 axis (agents.oracle "reference" with shift): its fingers land on the cube, so the env rejects it
@@ -46,14 +46,16 @@ def main(argv=None) -> int:
     from stable_baselines3.common.env_checker import check_env
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=1500, help="env steps (grasps) of PPO training")
+    ap.add_argument("--steps", type=int, default=3000, help="env steps (grasps) of PPO training")
     ap.add_argument("--shift", type=float, default=0.02, help="how far the base grasp is spoiled (m)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     env = make_env(a.shift)
     check_env(env, warn=True)
     # one-step episodes: gamma is irrelevant; small rollouts so that the policy updates every 64 grasps
-    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=4, learning_rate=3e-4, seed=a.seed, verbose=0)
+    # exploration std 0.3 (SB3's default is 1.0: residuals at the bounds, which break every grasp)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=4, learning_rate=3e-4, seed=a.seed, verbose=0,
+                policy_kwargs={"log_std_init": float(np.log(0.3))})
     before = success(model, env)
     model.learn(total_timesteps=a.steps, progress_bar=False)
     after = success(model, env)
