@@ -196,14 +196,13 @@ def check_manifest(root: Path) -> dict | None:
 
 
 def dataset_dirs() -> list[Path]:
-    """Where named datasets live: $MG_ENV_DATASETS (os.pathsep-separated), then the checkout's datasets/."""
+    """Where named datasets live: $MG_ENV_DATASETS (os.pathsep-separated), then ./datasets (the checkout,
+    when run from its root as every command of the README is). Datasets are not package data: v1 is ~25 MB."""
     import os
 
     dirs = [Path(d) for d in os.environ.get("MG_ENV_DATASETS", "").split(os.pathsep) if d]
-    here = Path(__file__).resolve()
-    for up in (here.parents[2], here.parents[3]):  # checkout: <repo>/dataset_tools/synth; wheel: one deeper
-        if (up / "datasets").is_dir():
-            dirs.append(up / "datasets")
+    if (Path.cwd() / "datasets").is_dir():
+        dirs.append(Path.cwd() / "datasets")
     return dirs
 
 
