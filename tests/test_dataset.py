@@ -168,3 +168,22 @@ def test_datasets_load_by_name_and_regenerate_their_conversations(tmp_path, monk
     (part / "shards" / "cube_4cm__panda.json").write_text("{}")
     with pytest.raises(FileNotFoundError, match="1 of 2 shards finished"):
         load_dataset("partial")
+
+
+def test_committed_v1_shards_match_their_build_so_any_machine_can_continue_it():
+    """datasets/multigraspset_v1 is built shard by shard across machines: every committed shard must
+    have the build's parameters and seed (or a rerun would refuse or redo it) and the rows its stats say."""
+    root = Path(__file__).parents[1] / "datasets" / "multigraspset_v1"
+    build = json.loads((root / "build.json").read_text())
+    assert build["grasps_per_object"] == 8 and build["hands"] == ["allegro", "shadow", "panda"]
+    from mg_env.objects import list_objects
+
+    assert sorted(build["objects"]) == sorted(list_objects())  # the whole library
+    done = sorted((root / "shards").glob("*.json"))
+    assert done, "no finished shard committed"
+    for path in done:
+        s = json.loads(path.read_text())
+        assert (s["k"], s["params"]) == (build["grasps_per_object"], build["params"]), path.name
+        assert s["seed"] == B.shard_seed(build["seed"], s["object_id"], s["hand"]), path.name
+        rows = read_rows(path.with_suffix(".parquet"))
+        assert len(rows) == s["n_kept"] <= 8 and all(r["split"] in ("train", "val", "test") for r in rows)
