@@ -43,12 +43,27 @@ def fit_cost(grasp: Grasp, points: np.ndarray, tree: cKDTree | None = None) -> f
     spec = grasp.spec
     tree = tree or cKDTree(np.asarray(points, np.float64))
     poses = spec.link_poses(grasp.to_matrix(), grasp.joints)
-    hp = hand_points(spec)
-    gap = tree.query(hp.posed(poses))[0] * 100.0
-    names = np.asarray(hp.link_names)[hp.link_index]
-    gaps = [gap[np.isin(names, links)].min() for links in spec.fingers.values() if np.isin(names, links).any()]
+    gaps = [100.0 * d for _, _, d in filter(None, finger_gaps(spec, poses, tree))]
     depth = points_in_hand_depth_cm(spec, poses, points)
     return float(np.mean(gaps) + PEN_WEIGHT * max(0.0, depth - BACKOFF_TOL))
+
+
+def finger_gaps(spec, poses: dict[str, np.ndarray], tree: cKDTree) -> list[tuple[np.ndarray, int, float] | None]:
+    """Per finger of `spec.fingers`, in order: (its surface point nearest the cloud, the index of the
+    cloud point nearest it, their distance in m); None for a finger without surface points."""
+    hp = hand_points(spec)
+    surface = hp.posed(poses)
+    dist, idx = tree.query(surface)
+    names = np.asarray(hp.link_names)[hp.link_index]
+    out = []
+    for links in spec.fingers.values():
+        mine = np.flatnonzero(np.isin(names, links))
+        if len(mine) == 0:
+            out.append(None)
+            continue
+        j = mine[np.argmin(dist[mine])]
+        out.append((surface[j], int(idx[j]), float(dist[j])))
+    return out
 
 
 def best_fit(grasps: list[Grasp], points: np.ndarray) -> Grasp:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -87,7 +88,7 @@ def main(argv=None) -> int:
     objects = train_objects(args)
     res = {"command": "python bench/refiner.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
-           "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
            "objects": objects, "hands": {}}
     for hand in a.hands:
         times = step_times(hand, objects, args)

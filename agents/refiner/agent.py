@@ -10,7 +10,6 @@ refined agent is as deterministic as its base.
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import torch
 
 from mg_env.grasp import Grasp
 
-from ..base import Agent, hand_of, make_agent, register_agent
+from ..base import Agent, make_agent, register_agent
 from .features import REFINER_HANDS, apply_residual, refiner_features
 from .policy import RefinerPolicy
 

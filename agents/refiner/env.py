@@ -13,7 +13,7 @@ envs of different hands share one vector env.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Callable
 
 import gymnasium as gym
@@ -76,7 +76,8 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.weights, self.bounds, self.deterministic = reward, bounds, deterministic
         self._cache: dict = {}
         self._k = 0  # which proposer made the current proposal
-        self._clouds: dict = {}
+        self._clouds: dict = {}  # object -> (FIT_POINTS of its cloud, their kd-tree), for the fit-cost hint
+        self._fit_cloud = None
         self.spec_hand = env.unwrapped.spec_hand
         self.observation_space = spaces.Dict({
             "points": spaces.Box(-np.inf, np.inf, (N_LOCAL_POINTS, 3), np.float32),
@@ -134,6 +135,3 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _copy(self) -> dict:
         return {k: v.copy() for k, v in self._features.items()}
-
-    def reward_config(self) -> dict:
-        return asdict(self.weights)

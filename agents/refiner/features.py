@@ -26,10 +26,10 @@ from scipy.spatial.transform import Rotation
 
 from mg_env.grasp import POSITION_LIMIT, Grasp
 from mg_env.hands import get_hand
-from mg_env.hands.surface import hand_points
 from mg_env.metrics import points_in_hand_depth_cm
 
 from ..common import hand_centre
+from ..fitting import finger_gaps
 
 # The hands one refiner network serves (one output head each); the feature layout pads to the largest.
 REFINER_HANDS = ("allegro", "shadow", "panda")
@@ -89,18 +89,11 @@ def refiner_features(obs: dict, grasp: Grasp) -> dict[str, np.ndarray]:
     local = ((pts[np.atleast_1d(near)] - centre) @ R) / LENGTH_SCALE  # wrist-frame axes, hand centre origin
 
     poses = spec.link_poses(T, grasp.joints)
-    hp = hand_points(spec)
-    surface = hp.posed(poses)
-    dist, idx = tree.query(surface)
-    names = np.asarray(hp.link_names)[hp.link_index]
     fingers = np.zeros((MAX_FINGERS, 5))
-    for k, links in enumerate(list(spec.fingers.values())[:MAX_FINGERS]):
-        mine = np.flatnonzero(np.isin(names, links))
-        if len(mine) == 0:
-            continue
-        j = mine[np.argmin(dist[mine])]
-        gap = (pts[idx[j]] - surface[j]) @ R / LENGTH_SCALE
-        fingers[k] = [*gap, dist[j] / LENGTH_SCALE, 1.0]
+    for k, near in enumerate(finger_gaps(spec, poses, tree)[:MAX_FINGERS]):
+        if near is not None:
+            point, i, dist = near
+            fingers[k] = [*((pts[i] - point) @ R / LENGTH_SCALE), dist / LENGTH_SCALE, 1.0]
 
     lim = spec.joint_limits
     joints = np.zeros(MAX_JOINTS)
