@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .card import empty_shard_reason
 from .synth.dataset import BUILD_FILE  # written first: the build parameters; marks the folder as ours
 
 DEX_HANDS = ("allegro", "shadow")
@@ -165,8 +166,9 @@ def choose_objects(n: int, seed: int, build_order: bool = False) -> list[str]:
 
 
 def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite=None,
-             request: dict | None = None) -> dict:
-    """Merge the finished shards into the dataset files; the manifest goes last (the finished marker)."""
+             request: dict | None = None, recheck_per_hand: int = 20) -> dict:
+    """Merge the finished shards into the dataset files; the manifest goes last (the finished marker).
+    `recheck_per_hand` kept grasps per hand are re-simulated in fresh envs for the card (0: none)."""
     from mg_env.objects import load_asset
     from .synth.conversations import make_conversations
     from mg_env.cache import atomic_write_bytes, atomic_write_json
@@ -196,6 +198,9 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
                        "conversations": sum(1 for c in convs if c["hands"][0] == h)}
     from .synth.cross_check import agreement
 
+    from .card import card_stats, dataset_card
+    from .recheck import recheck_rows
+
     stats = {"seed": seed, "objects": objects, "hands": hands, "n_grasps": len(rows), "n_conversations": len(convs),
              "per_hand": per_hand, "cross_check": agreement(rows),
              "by_type": {t: sum(1 for c in convs if c["type"] == t) for t in ("single", "mix", "cross_hand")},
@@ -203,6 +208,11 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
              "empty_shards": [{"shard": shard_name(s["object_id"], s["hand"]), "candidates": s["n_candidates"],
                                "tested": s["n_tested"], "why": empty_shard_reason(s)}
                               for s in shard_stats if s["n_kept"] == 0]}
+    k = (request or {}).get("grasps_per_object") or max((s["k"] for s in shard_stats), default=0)
+    stats.update(card_stats(rows, shard_stats, parts, k, hands))
+    if recheck_per_hand:  # before the card and the manifest: the card reports it
+        stats["recheck"] = recheck_rows(rows, recheck_per_hand, seed)
+        atomic_write_json(out / "recheck.json", stats["recheck"])
     atomic_write_json(out / "stats.json", stats)
     atomic_write_bytes(out / "README.md", dataset_card(stats).encode())
     conv_source = "regenerable" if rewrite is None else "rewritten"  # may grasps + seed reproduce them?
@@ -210,55 +220,6 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
                                "conversations": conv_source},
                    counts={"grasps": len(rows), "conversations": len(convs), "shards": len(shard_stats)})
     return stats
-
-
-def empty_shard_reason(s: dict) -> str:
-    """Why a shard kept no grasp, in words (for the log and the dataset card)."""
-    if s["n_candidates"] == 0:
-        why = f"the {'optimiser' if s['hand'] in DEX_HANDS else 'antipodal sampler'} produced no candidates"
-        try:
-            from mg_env.hands import get_hand
-            from mg_env.objects import load_asset
-
-            spec = get_hand(s["hand"])
-            hull = load_asset(s["object_id"]).mesh.convex_hull  # thinnest width: along one of its face normals
-            proj = hull.face_normals @ hull.vertices.T
-            thin = float((proj.max(1) - proj.min(1)).min())
-            if spec.n_joints == 1 and thin > float(spec.joint_limits[0, 1]):
-                why += (f": the object is {100 * thin:.1f} cm at its thinnest, the {s['hand']} opens "
-                        f"{100 * float(spec.joint_limits[0, 1]):.1f} cm")
-        except Exception:  # noqa: BLE001 - the reason is a courtesy; the counts above are the facts
-            pass
-        return why
-    if s["n_tested"] == 0:
-        return f"none of the {s['n_candidates']} candidates was selected for a physics test"
-    return f"no grasp kept from {s['n_tested']} physics tests ({s['n_success']} physics successes)"
-
-
-def dataset_card(s: dict) -> str:
-    lines = ["# Grasp dataset (mg_env, Multi-GraspSet style)", "",
-             "Built by `python -m dataset_tools.build` (see docs/dataset.md). Files: `grasps.parquet` (one row per "
-             "kept grasp), `conversations.jsonl` (LLaVA-style, rows referenced by `grasp_ids`), `bounds.json` "
-             "(per-hand per-dimension bounds over the train split), `stats.json`, `shards/`.", "",
-             f"Seed {s['seed']}; {len(s['objects'])} objects: {', '.join(s['objects'])}.", "",
-             "| Hand | Objects | Grasps | Conversations | Tested | Physics success | Acceptance |",
-             "|---|---|---|---|---|---|---|"]
-    for h, d in s["per_hand"].items():
-        lines.append(f"| {h} | {d['objects']} | {d['grasps']} | {d['conversations']} | {d['tested']} | "
-                     f"{d['physics_success']} | {d['acceptance']:.2f} |")
-    tot = s["per_hand"].values()
-    lines.append(f"| total | {len(s['objects'])} | {s['n_grasps']} | {s['n_conversations']} | "
-                 f"{sum(d['tested'] for d in tot)} | {sum(d['physics_success'] for d in tot)} | - |")
-    lines += ["", "Acceptance = kept / physically tested candidates (kept: env success and initial penetration "
-              "<= 3 mm).", "", f"Conversation types: {s['by_type']}; levels: {s['by_level']}.", ""]
-    from .synth.cross_check import card_lines
-
-    lines += card_lines(s.get("cross_check", {}))
-    if s.get("empty_shards"):
-        lines += ["## Shards without grasps", "", "| Shard | Candidates | Tested | Why |", "|---|---|---|---|"]
-        lines += [f"| {e['shard']} | {e['candidates']} | {e['tested']} | {e['why']} |" for e in s["empty_shards"]]
-        lines.append("")
-    return "\n".join(lines)
 
 
 def _load_hook(spec: str | None):

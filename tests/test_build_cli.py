@@ -188,4 +188,4 @@ def test_shard_without_candidates_says_why(tmp_path, capsys, isolated_library):
     err = capsys.readouterr().err
     assert f"shard {oid}__panda: no grasp: {why}" in err, err
     card = (out / "README.md").read_text()
-    assert "## Shards without grasps" in card and f"| {oid}__panda | 0 | 0 | {why} |" in card
+    assert "## Pairs with fewer than 1 grasps" in card and f"| {oid}__panda | 0 | 0 | 0 | {why} |" in card
