@@ -217,11 +217,12 @@ def test_retrieval_candidates_keep_the_best_fitting_transfer():
     tree = cKDTree(obs["points"])
     fits = [fit_cost(agent.transfer(i, obs), obs["points"], tree) for i in rows]
     np.testing.assert_allclose(agent.act(obs).to_vector(), agent.transfer(rows[int(np.argmin(fits))], obs).to_vector())
-    # a hand pushed 2 cm into the object fits worse than the same hand just touching it
-    g = agent.transfer(rows[0], obs)
+    # a hand pushed 2 cm into the object fits worse than the same hand touching it (the cube's own grasp)
+    cube = fixture_obs("allegro", "cube_6cm")
+    g = agent.act(cube)
     a = g.to_matrix()[:3, :3] @ np.asarray(get_hand("allegro").approach)
     deep = Grasp("allegro", g.position + 0.02 * a, g.rotation, g.joints)
-    assert fit_cost(deep, obs["points"], tree) > fit_cost(g, obs["points"], tree)
+    assert fit_cost(deep, cube["points"]) > fit_cost(g, cube["points"]) + 1.0
 
 
 def test_cvae_samples_keep_the_best_fit(cvae_checkpoint):

@@ -51,7 +51,11 @@ def test_fixture_loader_typed_records():
     for hand, b in ds.bounds.items():
         assert len(b["lower"]) == len(b["upper"]) == get_hand(hand).grasp_dim
         assert all(lo <= hi for lo, hi in zip(b["lower"], b["upper"]))
-    assert (FIXTURE / "README.md").read_text().count("| allegro |") == 1
+    card = (FIXTURE / "README.md").read_text()
+    a = ds.stats["per_hand"]["allegro"]
+    assert f"| allegro | {a['objects']} | {a['grasps']} | {a['conversations']} |" in card  # the per-hand counts
+    for section in ("## Quality per hand", "## Build time", "## Re-check in fresh envs", "## Grasps per part"):
+        assert section in card, section
     assert ds.stats["n_conversations"] == len(ds.conversations)
     assert sum(p.stat().st_size for p in FIXTURE.rglob("*") if p.is_file()) < 1_000_000
 
