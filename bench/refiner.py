@@ -1,5 +1,7 @@
 """Throughput of the refiner's PPO loop against the env it drives: env-steps/s of the training loop
-(agents/refiner/train.py's `collect`, 2 env processes) vs 2 x (1 / median env.step) of one env.
+(agents/refiner/train.py: collection + PPO update, 2 env processes) vs 2 x (1 / median env.step) of one env,
+for both rollout modes (`--rollout workers`: each process runs its episodes with a policy copy;
+`lockstep`: one vector step per grasp).
 
     python bench/refiner.py [--hands panda allegro] [--objects 8] [--updates 6] [--out bench/results/refiner.json]
 
@@ -7,7 +9,8 @@ The reference is the raw `env.step(grasp)` of the same hand on the same objects 
 training), timed in this process on the base agent's proposals with the policy's initial exploration
 noise. Trial times are heavy-tailed (a trial stops at its first failed check: 5 ms to 100 ms), and a
 lock-step vector env waits for the slower of its trials, so the file also reports the lock-step
-bound 2 / E[max(t1, t2)] estimated from the same timings. The loop is timed after a warm-up
+bound 2 / E[max(t1, t2)] estimated from the same timings; processes that never wait for each other are
+bounded by 2 / E[t]. The loop is timed after a warm-up
 pass in which every env process has loaded every object and cached its proposals (a one-time
 cost of ~2 s per new object, reported separately). Wall times: run it on an otherwise idle machine.
 """
@@ -50,26 +53,35 @@ def step_times(hand: str, objects: list[str], args) -> np.ndarray:
     return np.asarray(times)
 
 
-def loop_rate(hand: str, objects: list[str], args, updates: int) -> tuple[float, float]:
+def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -> tuple[float, float]:
+    """env-steps/s of train.py's loop (collection + PPO update) with 2 env processes of `hand`."""
     import torch
 
     from agents.refiner.policy import RefinerPolicy
-    from agents.refiner.train import collect, make_envs
+    from agents.refiner.train import collect, collect_in_workers, make_envs, ppo_update
 
-    args.hands, args.num_envs = [hand], 2
+    args.hands, args.num_envs, args.rollout = [hand], 2, rollout
     t = time.perf_counter()
     envs = make_envs(args, objects)
     obs, _ = envs.reset(seed=0)
     policy = RefinerPolicy()
+    opt = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
     torch.set_num_threads(1)
-    for _ in range(max(2, 2 * len(objects) // args.num_steps + 1)):  # warm-up: every object seen by both
-        _, obs, _ = collect(envs, policy, obs, args)
+
+    def one(update: int):
+        nonlocal obs
+        if rollout == "workers":
+            batch, results = collect_in_workers(envs, policy, args, update)
+        else:
+            batch, obs, results = collect(envs, policy, obs, args)
+        ppo_update(policy, opt, batch, args)
+        return len(results)
+
+    for u in range(max(2, 2 * len(objects) // args.num_steps + 1)):  # warm-up: every object seen by both
+        one(u)
     warm = time.perf_counter() - t
     t = time.perf_counter()
-    n = 0
-    for _ in range(updates):
-        _, obs, results = collect(envs, policy, obs, args)
-        n += len(results)
+    n = sum(one(1000 + u) for u in range(updates))
     rate = n / (time.perf_counter() - t)
     envs.close()
     return rate, warm
@@ -82,6 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--hands", nargs="+", default=["panda", "allegro"])
     ap.add_argument("--objects", type=int, default=8)
     ap.add_argument("--updates", type=int, default=6, help="timed updates of 2 x 32 grasps each")
+    ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=["workers", "lockstep"])
     ap.add_argument("--out", default="bench/results/refiner.json")
     a = ap.parse_args(argv)
     args = Args(n_objects=a.objects)
@@ -93,18 +106,20 @@ def main(argv=None) -> int:
     for hand in a.hands:
         times = step_times(hand, objects, args)
         step = float(np.median(times))
-        rate, warm = loop_rate(hand, objects, args, a.updates)
         ideal = 2.0 / step
-        # a lock-step vector env waits for the slower of its two trials: its best rate is 2 / E[max(t1, t2)]
+        # a lock-step vector env waits for the slower of its two trials: its best rate is 2 / E[max(t1, t2)];
+        # processes that never wait for each other are bounded by 2 / E[t] (the mean, not the median)
         pairs = np.random.default_rng(1).choice(times, size=(10000, 2))
-        lockstep = 2.0 / float(pairs.max(1).mean())
-        res["hands"][hand] = {"median_env_step_s": step, "mean_env_step_s": float(times.mean()),
-                              "ideal_steps_per_s": ideal, "lockstep_bound_steps_per_s": lockstep,
-                              "loop_steps_per_s": rate, "ratio": rate / ideal, "ratio_to_lockstep_bound": rate / lockstep,
-                              "warmup_s": warm}
-        print(f"{hand}: median env.step {1000 * step:.1f} ms (mean {1000 * times.mean():.1f}) -> ideal {ideal:.1f} "
-              f"steps/s with 2 envs, lock-step bound {lockstep:.1f}; PPO loop {rate:.1f} steps/s = "
-              f"{100 * rate / ideal:.0f} % of ideal, {100 * rate / lockstep:.0f} % of the bound (warm-up {warm:.0f} s)")
+        bounds = {"lockstep": 2.0 / float(pairs.max(1).mean()), "workers": 2.0 / float(times.mean())}
+        r = {"median_env_step_s": step, "mean_env_step_s": float(times.mean()), "ideal_steps_per_s": ideal}
+        for mode in a.rollouts:
+            rate, warm = loop_rate(hand, objects, args, a.updates, mode)
+            r[mode] = {"loop_steps_per_s": rate, "ratio": rate / ideal, "bound_steps_per_s": bounds[mode],
+                       "bound_ratio": bounds[mode] / ideal, "ratio_to_bound": rate / bounds[mode], "warmup_s": warm}
+            print(f"{hand} {mode}: median env.step {1000 * step:.1f} ms (mean {1000 * times.mean():.1f}) -> ideal "
+                  f"{ideal:.1f} steps/s with 2 envs, bound {bounds[mode]:.1f}; PPO loop {rate:.1f} steps/s = "
+                  f"{100 * rate / ideal:.0f} % of ideal, {100 * rate / bounds[mode]:.0f} % of the bound (warm-up {warm:.0f} s)")
+        res["hands"][hand] = r
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
     return 0

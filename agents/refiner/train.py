@@ -27,6 +27,7 @@ import time
 from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -52,6 +53,9 @@ class Args:
     # --- PPO (CleanRL's continuous-action defaults unless said) -------------------------------------
     init_std: float = 0.1  # exploration std of the residual's pre-tanh u at the start (policy.INIT_STD's reason)
     num_envs: int = 3  # env processes; one per hand by default (2 cores: a third process fills the gaps)
+    rollout: str = "workers"  # "workers": each env process runs its episodes with a copy of the policy
+    # and the processes meet once per update (bench/refiner.py: the faster); "lockstep": one vector
+    # step per grasp, every process waits for the slowest trial of the step (heavy-tailed: 5-100 ms)
     num_steps: int = 32  # grasps per env per update: 96 samples per update with 3 envs
     update_epochs: int = 4
     num_minibatches: int = 4
@@ -121,7 +125,7 @@ def train_objects(args: Args) -> list[str]:
 
 
 class RefineWrapper:
-    """Picklable `make_vec` wrapper: env -> RefineEnv with the bases built inside the worker."""
+    """Picklable `make_vec` wrapper: env -> Collector(RefineEnv) with the bases built inside the worker."""
 
     def __init__(self, args: Args):
         self.args = args
@@ -131,14 +135,58 @@ class RefineWrapper:
         a = self.args
         weights = RewardWeights(contact=a.contact, fit=a.fit, penetration=a.penetration, proposal=a.proposal)
         # the bases are deterministic given (object, instruction): retrieval, the cvae at its z_scale 0
-        return RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True)
+        return Collector(RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True))
+
+
+class Collector(gym.Wrapper):
+    """Runs whole one-step episodes inside its env process with a local copy of the policy
+    (`envs.call("collect", ...)`): the learner sends the weights once per update instead of an
+    action per grasp, so the processes wait for one another once per batch, not after every trial.
+    Transparent otherwise (reset/step pass through)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.policy = RefinerPolicy()
+        self.obs = None
+        self.rank = 0  # which process of the vector env (`envs.set_attr("rank", ...)`): its noise seed
+
+    def reset(self, **kwargs):
+        self.obs, info = self.env.reset(**kwargs)
+        return self.obs, info
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.obs = None  # a finished episode: the next collect starts with a reset
+        return out
+
+    def collect(self, n: int, weights: dict, seed: int) -> dict:
+        """n episodes with `weights`, exploration noise seeded by (seed, rank): arrays as `collect` batches them."""
+        torch.manual_seed(seed + self.rank)
+        self.policy.load_state_dict(weights)
+        keys = ("points", "state", "u", "logp", "value", "reward")
+        buf, results = {k: [] for k in keys}, []
+        for _ in range(n):
+            if self.obs is None:
+                self.reset()
+            points, state = to_tensors({k: v[None] for k, v in self.obs.items()})
+            with torch.no_grad():
+                dist, value = self.policy.distribution(points, state)
+                u = dist.sample()
+            _, reward, _, _, info = self.step(torch.tanh(u)[0].numpy())
+            for k, v in zip(keys, (points, state, u, log_prob(dist, u), value, torch.tensor([reward], dtype=torch.float32))):
+                buf[k].append(v)
+            results.append({"hand": info["hand"], "proposer": info["proposer"], "success": bool(info["success"]),
+                            "reward": float(reward)})
+        return {"batch": {k: torch.cat(v) for k, v in buf.items()}, "results": results}
 
 
 def make_envs(args: Args, objects: list[str]):
     import mg_env
 
     ids = [mg_env.env_id(h) for h in args.hands]
-    return mg_env.make_vec(ids, num_envs=args.num_envs, wrappers=[RefineWrapper(args)], objects=objects, metrics=None)
+    envs = mg_env.make_vec(ids, num_envs=args.num_envs, wrappers=[RefineWrapper(args)], objects=objects, metrics=None)
+    envs.set_attr("rank", list(range(args.num_envs)))  # each Collector's noise seed
+    return envs
 
 
 # --- PPO ----------------------------------------------------------------------------------------
@@ -180,6 +228,16 @@ def ppo_update(policy, opt, batch: dict, args: Args) -> dict:
 
 def to_tensors(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.as_tensor(obs["points"], dtype=torch.float32), torch.as_tensor(obs["state"], dtype=torch.float32)
+
+
+def collect_in_workers(envs, policy, args: Args, update: int):
+    """num_steps episodes in each env process (`Collector.collect`), with the current weights; returns
+    (batch, per-grasp results). Each process's noise is seeded by (seed, update, process)."""
+    weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    parts = envs.call("collect", args.num_steps, weights, args.seed * 1_000_003 + update * 1009)
+    batch = {k: torch.cat([p["batch"][k] for p in parts]) for k in parts[0]["batch"]}
+    results = [{**r, "base": args.bases[r.pop("proposer")]} for p in parts for r in p["results"]]
+    return batch, results
 
 
 def collect(envs, policy, obs, args: Args):
@@ -275,7 +333,10 @@ def main(argv=None) -> int:
     t_start = time.time() - elapsed
     while time.time() - t_start < args.minutes * 60 and step < args.total_steps:
         t0 = time.time()
-        batch, obs, results = collect(envs, policy, obs, args)
+        if args.rollout == "workers":
+            batch, results = collect_in_workers(envs, policy, args, update)
+        else:
+            batch, obs, results = collect(envs, policy, obs, args)
         sps = len(results) / (time.time() - t0)
         stats = ppo_update(policy, opt, batch, args)
         step += len(results)
