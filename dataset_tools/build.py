@@ -373,12 +373,7 @@ def _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, pro
             ready, pending = ray.wait(pending, num_returns=1)
             done(ray.get(ready[0]))
     elif workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            for f in as_completed([ex.submit(run_shard, *a) for a in args]):
-                done(f.result())
+        _run_pool(run_shard, args, workers, done, tqdm)
     else:
         for a in args:
             done(run_shard(*a))
@@ -388,6 +383,29 @@ def _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, pro
         print(f"{len(missing)} of {len(jobs)} shards not finished; rerun the same command to resume", file=sys.stderr)
         return False
     return True
+
+
+POOL_RESTARTS = 3  # a worker killed abruptly (v1: one segfault in libOpen3D in ~1,000 shards) restarts the pool
+
+
+def _run_pool(fn, args: list[tuple], workers: int, done, tqdm) -> None:
+    """`fn(*a)` (run_shard) for each shard in a process pool; when a worker dies, the unfinished shards
+    go to a new pool (finished ones are on disk), at most POOL_RESTARTS times."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    for attempt in range(POOL_RESTARTS + 1):
+        pending = [a for a in args if not (Path(a[4]) / "shards" / (shard_name(a[0], a[1]) + ".json")).exists()]
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+                for f in as_completed([ex.submit(fn, *a) for a in pending]):
+                    done(f.result())
+            return
+        except BrokenProcessPool as e:
+            if attempt == POOL_RESTARTS:
+                raise
+            tqdm.write(f"a worker died ({e}); restarting the pool for the unfinished shards", file=sys.stderr)
 
 
 def int_at_least(lo: int):

@@ -189,3 +189,28 @@ def test_shard_without_candidates_says_why(tmp_path, capsys, isolated_library):
     assert f"shard {oid}__panda: no grasp: {why}" in err, err
     card = (out / "README.md").read_text()
     assert "## Pairs with fewer than 1 grasps" in card and f"| {oid}__panda | 0 | 0 | 0 | {why} |" in card
+
+
+def _shard_or_die_once(object_id, hand, k, seed, out, params):
+    """A stand-in for run_shard in a spawned worker: the first call kills its process, as a segfault would."""
+    import os
+
+    marker = Path(out) / "died_once"
+    if not marker.exists():
+        marker.write_text("")
+        os._exit(1)
+    stats = {"object_id": object_id, "hand": hand, "n_kept": 1}
+    (Path(out) / "shards" / B.shard_name(object_id, hand)).with_suffix(".json").write_text(json.dumps(stats))
+    return stats
+
+
+def test_a_worker_that_dies_does_not_stop_the_build(tmp_path, capsys):
+    from tqdm import tqdm
+
+    (tmp_path / "shards").mkdir()
+    args = [(o, "panda", 1, 0, str(tmp_path), None) for o in ("cube_4cm", "sphere_6cm", "cube_6cm")]
+    finished = []
+    B._run_pool(_shard_or_die_once, args, 2, finished.append, tqdm)
+    assert (tmp_path / "died_once").exists()  # a worker did die
+    assert sorted(s["object_id"] for s in finished) == ["cube_4cm", "cube_6cm", "sphere_6cm"]
+    assert "restarting the pool" in capsys.readouterr().err

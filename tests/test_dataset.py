@@ -191,3 +191,49 @@ def test_committed_v1_shards_match_their_build_so_any_machine_can_continue_it():
         assert s["seed"] == B.shard_seed(build["seed"], s["object_id"], s["hand"]), path.name
         rows = read_rows(path.with_suffix(".parquet"))
         assert len(rows) == s["n_kept"] <= 8 and all(r["split"] in ("train", "val", "test") for r in rows)
+
+
+V1 = Path(__file__).parents[1] / "datasets" / "multigraspset_v1"
+
+
+@pytest.mark.slow  # the first load regenerates v1's conversations (not in git) from its grasps
+def test_v1_loads_by_name_with_its_counts_splits_and_checksums(monkeypatch):
+    """A fresh clone loads the shipped v1 with one call; what it loads is what the build made."""
+    from collections import Counter
+
+    from dataset_tools.synth.dataset import DATASET_FILES, file_digest
+    from mg_env.objects import list_objects, split_of
+
+    monkeypatch.chdir(V1.parents[1])  # the checkout's root, as every README command runs
+    monkeypatch.delenv("MG_ENV_DATASETS", raising=False)
+    ds = load_dataset("multigraspset_v1")
+    manifest = json.loads((V1 / "manifest.json").read_text())
+    build = manifest["build"]
+    # checksums: every file (the regenerated conversations included) is the one the build wrote
+    for name in DATASET_FILES:
+        assert file_digest(V1 / name) == manifest["files"][name], name
+    # counts: the whole library x 3 hands, every grasp of every shard, nothing more
+    objects = list_objects()
+    assert sorted(build["objects"]) == sorted(objects) and manifest["counts"]["shards"] == 3 * len(objects)
+    shards = [json.loads(p.read_text()) for p in sorted((V1 / "shards").glob("*.json"))]
+    assert len(shards) == 3 * len(objects)
+    assert len(ds.grasps) == manifest["counts"]["grasps"] == sum(s["n_kept"] for s in shards)
+    assert len(ds.conversations) == manifest["counts"]["conversations"]
+    per_pair = Counter((g.object_id, g.hand) for g in ds.grasps)
+    for s in shards:
+        assert per_pair[(s["object_id"], s["hand"])] == s["n_kept"] <= build["grasps_per_object"]
+    short = {e["shard"] for e in ds.stats["short_shards"]}  # the card lists every pair short of 8, with why
+    assert short == {f"{s['object_id']}__{s['hand']}" for s in shards if s["n_kept"] < build["grasps_per_object"]}
+    # splits: 80/10/10 by object within each category; every grasp carries its object's split
+    assert all(g.split == split_of(g.object_id) for g in ds.grasps)
+    by_cat = {}
+    for o in objects:
+        by_cat.setdefault(load_asset(o).category, Counter())[split_of(o)] += 1
+    for cat, c in by_cat.items():
+        n = sum(c.values())
+        if cat in ("cube", "cylinder", "sphere"):  # the 4 primitives: train only
+            assert c["train"] == n, cat
+            continue
+        for split, frac in (("train", 0.8), ("val", 0.1), ("test", 0.1)):
+            assert abs(c[split] - frac * n) <= 1, (cat, dict(c))
+    assert {g.split for g in ds.grasps} == {"train", "val", "test"}
