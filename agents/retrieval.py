@@ -37,18 +37,22 @@ class RetrievalAgent(Agent):
     text_weight (1.0): equal say to object and instruction, both terms normalised to O(1);
     backoff (true): back off penetrating transfers along the approach axis; candidates (1): transfer
     the k nearest distinct grasps and keep the one that fits the observed cloud best; hands / objects
-    (default all): restrict the index (e.g. leave an object out in tests)."""
+    (default all): restrict the index (e.g. leave an object out in tests); leave_out_query (false):
+    never retrieve the observed object's own grasps, so that on an object of the index it proposes
+    what it would for an unseen one (training a refiner on the index's own objects)."""
 
     def __init__(self, dataset: str | None = None, split: str = "train", shape_weight: float = 1.0,
                  text_weight: float = 1.0, backoff: bool = True, candidates: int = 1, hands: list[str] | None = None,
-                 objects: list[str] | None = None, seed: int = 0, _index: dict | None = None):
+                 objects: list[str] | None = None, leave_out_query: bool = False, seed: int = 0,
+                 _index: dict | None = None):
         if shape_weight < 0 or text_weight < 0 or shape_weight + text_weight == 0:
             raise ValueError("retrieval: shape_weight and text_weight must be >= 0 and not both 0")
         if int(candidates) < 1:
             raise ValueError(f"retrieval: candidates must be >= 1, got {candidates}")
         self.config = {"dataset": None if dataset is None else str(dataset), "split": split,
                        "shape_weight": float(shape_weight), "text_weight": float(text_weight), "backoff": bool(backoff),
-                       "candidates": int(candidates), "hands": hands, "objects": objects}
+                       "candidates": int(candidates), "hands": hands, "objects": objects,
+                       "leave_out_query": bool(leave_out_query)}
         if _index is None:
             if dataset is None:
                 raise ValueError("retrieval agent needs dataset=DIR (its train split is the index) or a checkpoint")
@@ -63,7 +67,10 @@ class RetrievalAgent(Agent):
         """Index rows of the k nearest distinct training grasps of the obs' hand, nearest first."""
         hand = self.check_hand(hand_of(obs))
         ix = self.index
-        mine = np.flatnonzero(ix["hand"] == hand)
+        mine = ix["hand"] == hand
+        if self.config["leave_out_query"]:
+            mine &= ix["object"] != obs.get("object")
+        mine = np.flatnonzero(mine)
         d_shape = np.linalg.norm(ix["descriptor"][mine] - shape_descriptor(obs["points"]), axis=1) / float(ix["shape_norm"])
         if self.config["text_weight"] > 0:
             self._embed = self._embed or text_embedder()

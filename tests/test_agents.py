@@ -238,3 +238,12 @@ def test_cvae_samples_keep_the_best_fit(cvae_checkpoint):
     np.testing.assert_allclose(best.to_vector(), decoded[int(np.argmin(fits))].to_vector())
     with pytest.raises(ValueError, match="samples"):
         make_agent("cvae", checkpoint=cvae_checkpoint, samples=0)
+
+
+def test_retrieval_can_leave_the_observed_object_out():
+    """leave_out_query: on an object of its own index, retrieval transfers another object's grasp."""
+    agent = make_agent("retrieval", dataset=str(FIXTURE), split="all", leave_out_query=True, candidates=3)
+    plain = make_agent("retrieval", dataset=str(FIXTURE), split="all", candidates=3)
+    obs = fixture_obs("allegro", "cube_6cm")
+    assert {str(plain.index["object"][i]) for i in plain.neighbours(obs, 3)} >= {"cube_6cm"}
+    assert {str(agent.index["object"][i]) for i in agent.neighbours(obs, 3)} == {"mug_000"}

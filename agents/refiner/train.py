@@ -49,6 +49,8 @@ class Args:
     hands: list[str] = field(default_factory=lambda: ["allegro", "shadow", "panda"])
     objects: list[str] = field(default_factory=list)  # train on these instead (tests: one primitive)
     n_objects: int = 64  # train objects: loading a new object costs ~2 s per process once, so not all 264
+    leave_one_out: bool = False  # retrieval never proposes an object's own grasps, so the refiner can
+    # train on objects of retrieval's index (v1 holds every train object: none is left to exclude)
     seed: int = 0
     # --- PPO (CleanRL's continuous-action defaults unless said) -------------------------------------
     init_std: float = 0.1  # exploration std of the residual's pre-tanh u at the start (policy.INIT_STD's reason)
@@ -98,7 +100,7 @@ def make_base(spec: str, args: Args) -> Agent:
     name, _, opts = spec.partition(":")
     kwargs = json.loads(opts) if opts else {}
     if name == "retrieval":
-        return make_agent("retrieval", dataset=args.dataset, **kwargs)
+        return make_agent("retrieval", dataset=args.dataset, **{"leave_out_query": args.leave_one_out, **kwargs})
     if name == "cvae":
         if not args.cvae_checkpoint:
             raise ValueError("base 'cvae' needs --cvae-checkpoint FOLDER (python -m agents.train_cvae)")
@@ -107,7 +109,8 @@ def make_base(spec: str, args: Args) -> Agent:
 
 
 def train_objects(args: Args) -> list[str]:
-    """`n_objects` TRAIN-split library objects the bases were not fitted on, round robin over categories."""
+    """`n_objects` TRAIN-split library objects the bases were not fitted on (with `leave_one_out`: any),
+    round robin over categories."""
     if args.objects:
         return list(args.objects)
     try:
@@ -118,7 +121,7 @@ def train_objects(args: Args) -> list[str]:
         from dataset_tools.synth.dataset import load_dataset
     from mg_env.objects import list_objects, split_of
 
-    fitted = {r.object_id for r in load_dataset(args.dataset).grasps}
+    fitted = set() if args.leave_one_out else {r.object_id for r in load_dataset(args.dataset).grasps}
     pool = [o for o in choose_objects(len(list_objects()), args.seed, build_order=True)
             if split_of(o) == "train" and o not in fitted]
     return sorted(pool[: args.n_objects])
