@@ -1,6 +1,6 @@
 """Multi-GraspLLM speed on this CPU: time per grasp of each decoder, and training tokens/s.
 
-    python bench/graspllm.py [--checkpoint agents/graspllm/checkpoints/cpu_mix] [--n 5] [--threads 1]
+    python bench/graspllm.py [--checkpoint agents/graspllm/checkpoints/cpu_mix_v1] [--n 5] [--threads 1]
 
 Times are process CPU time (time.process_time: wall time on the shared machine measures the neighbours),
 medians over objects x hands, for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
@@ -80,7 +80,7 @@ def time_training(model: GraspLLM, steps: int = 4) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=str(ROOT / "agents/graspllm/checkpoints/cpu_mix"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "agents/graspllm/checkpoints/cpu_mix_v1"))
     ap.add_argument("--n", type=int, default=5, help="objects (x 3 hands) per decoder")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()

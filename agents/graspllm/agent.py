@@ -19,7 +19,7 @@ from mg_env.hands import get_hand
 from ..base import Agent, hand_of, register_agent
 from .model import GraspLLM
 
-DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "cpu_mix"
+DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "cpu_mix_v1"
 
 
 def object_name(object_id: str) -> str:
