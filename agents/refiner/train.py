@@ -347,7 +347,7 @@ def main(argv=None) -> int:
         row = {"update": update, "env_steps": step, "minutes": round((time.time() - t_start) / 60, 3),
                "env_steps_per_s": round(sps, 2), "reward": float(np.mean([r["reward"] for r in results])),
                "success": float(np.mean([r["success"] for r in results])),
-               "std": float(policy.log_std.exp().mean()), **{k: round(v, 5) for k, v in stats.items()}}
+               "std": float(policy.log_std.detach().exp().mean()), **{k: round(v, 5) for k, v in stats.items()}}
         for key, group in [("hand", h) for h in args.hands] + [("base", b) for b in args.bases]:
             s = [r["success"] for r in results if r[key] == group]
             row[f"success_{group.partition(':')[0]}"] = float(np.mean(s)) if s else ""
