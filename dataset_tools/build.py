@@ -50,6 +50,11 @@ def shard_name(object_id: str, hand: str) -> str:
     return f"{object_id}__{hand}"
 
 
+def shard_path(out: str | Path, object_id: str, hand: str, ext: str) -> Path:
+    """DIR/shards/<object>__<hand><ext>: ".parquet" (the rows) or ".json" (the stats: the finished marker)."""
+    return Path(out) / "shards" / (shard_name(object_id, hand) + ext)
+
+
 def shard_seed(seed: int, object_id: str, hand: str) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}:{object_id}:{hand}".encode()).digest()[:4], "big")
 
@@ -72,9 +77,9 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     from .synth.filter import PhysicsFilter
 
     p = {**default_params(), **(params or {})}
-    base = Path(out) / "shards" / shard_name(object_id, hand)
-    if base.with_suffix(".json").exists():
-        return json.loads(base.with_suffix(".json").read_text())
+    done = shard_path(out, object_id, hand, ".json")
+    if done.exists():
+        return json.loads(done.read_text())
     torch.set_num_threads(1)
     rng = np.random.default_rng(shard_seed(seed, object_id, hand))
     t0 = time.perf_counter()
@@ -98,8 +103,8 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
              "acceptance": (len(rows) / filt.n_tested) if filt.n_tested else 0.0,
              "time": {"generate": t_gen, "filter": t_filter, "annotate": t_ann, "total": time.perf_counter() - t0},
              "params": p, "synthesis": gen.report}  # per part: candidates, tested, kept, why none
-    write_parquet(base.with_suffix(".parquet"), rows)
-    atomic_write_json(base.with_suffix(".json"), stats)  # last: marks the shard finished
+    write_parquet(shard_path(out, object_id, hand, ".parquet"), rows)
+    atomic_write_json(done, stats)  # last: marks the shard finished
     return stats
 
 
@@ -178,9 +183,8 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     rows, shard_stats = [], []
     for o in objects:
         for h in hands:
-            base = out / "shards" / shard_name(o, h)
-            rows += read_rows(base.with_suffix(".parquet"))
-            shard_stats.append(json.loads(base.with_suffix(".json").read_text()))
+            rows += read_rows(shard_path(out, o, h, ".parquet"))
+            shard_stats.append(json.loads(shard_path(out, o, h, ".json").read_text()))
     parts = {o: list(load_asset(o).part_names) for o in objects}
     convs = make_conversations(rows, parts, seed=seed, rewrite=rewrite)
     write_parquet(out / "grasps.parquet", rows)
@@ -199,7 +203,7 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     from .synth.cross_check import agreement
 
     from .card import card_stats, dataset_card
-    from .recheck import recheck_rows
+    from .recheck import recheck_grasps
 
     stats = {"seed": seed, "objects": objects, "hands": hands, "n_grasps": len(rows), "n_conversations": len(convs),
              "per_hand": per_hand, "cross_check": agreement(rows),
@@ -211,7 +215,10 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     k = (request or {}).get("grasps_per_object") or max((s["k"] for s in shard_stats), default=0)
     stats.update(card_stats(rows, shard_stats, parts, k, hands))
     if recheck_per_hand:  # before the card and the manifest: the card reports it
-        stats["recheck"] = recheck_rows(rows, recheck_per_hand, seed)
+        from mg_env.grasp import Grasp
+
+        grasps = [(r["grasp_id"], r["object_id"], Grasp.from_vector(r["hand"], r["grasp"])) for r in rows]
+        stats["recheck"] = recheck_grasps(grasps, recheck_per_hand, seed)
         atomic_write_json(out / "recheck.json", stats["recheck"])
     atomic_write_json(out / "stats.json", stats)
     atomic_write_bytes(out / "README.md", dataset_card(stats).encode())
@@ -307,7 +314,7 @@ def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:
     stale = []
     for o in request["objects"]:
         for h in request["hands"]:
-            path = out / "shards" / (shard_name(o, h) + ".json")
+            path = shard_path(out, o, h, ".json")
             if path.exists():
                 s = json.loads(path.read_text())
                 if (s["k"], s["seed"], s["params"]) != (request["grasps_per_object"], shard_seed(request["seed"], o, h),
@@ -350,7 +357,7 @@ def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=N
 def _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, progress, tqdm) -> bool:
     """Run the missing shards (in this process, a process pool or Ray). True when all are finished."""
     jobs = [(o, h) for o in objects for h in hands]
-    todo = [j for j in jobs if not (out / "shards" / (shard_name(*j) + ".json")).exists()]
+    todo = [j for j in jobs if not shard_path(out, *j, ".json").exists()]
     if max_shards is not None:
         todo = todo[:max_shards]
     bar = tqdm(total=len(todo), desc="shards", disable=not progress)
@@ -378,7 +385,7 @@ def _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, pro
         for a in args:
             done(run_shard(*a))
     bar.close()
-    missing = [j for j in jobs if not (out / "shards" / (shard_name(*j) + ".json")).exists()]
+    missing = [j for j in jobs if not shard_path(out, *j, ".json").exists()]
     if missing:
         print(f"{len(missing)} of {len(jobs)} shards not finished; rerun the same command to resume", file=sys.stderr)
         return False
@@ -396,7 +403,7 @@ def _run_pool(fn, args: list[tuple], workers: int, done, tqdm) -> None:
     from concurrent.futures.process import BrokenProcessPool
 
     for attempt in range(POOL_RESTARTS + 1):
-        pending = [a for a in args if not (Path(a[4]) / "shards" / (shard_name(a[0], a[1]) + ".json")).exists()]
+        pending = [a for a in args if not shard_path(a[4], a[0], a[1], ".json").exists()]
         try:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
                 for f in as_completed([ex.submit(fn, *a) for a in pending]):

@@ -79,11 +79,14 @@ def part_counts(rows: list[dict], shard_stats: list[dict], parts: dict[str, list
     """Objects with two or more parts: per part and hand, the kept grasps touching it, and, for a part
     with none, why (the generator's per-part report, where the shard stored one)."""
     out = {}
+    touched_by = {}  # (object, hand) -> Counter of the parts its kept grasps touch
+    for r in rows:
+        touched_by.setdefault((r["object_id"], r["hand"]), Counter()).update(set(r["contact_parts"]))
     by_shard = {(s["object_id"], s["hand"]): s for s in shard_stats}
     for (o, h), s in sorted(by_shard.items()):
         if len(parts.get(o, ())) < 2:
             continue
-        touched = Counter(p for r in rows if r["object_id"] == o and r["hand"] == h for p in set(r["contact_parts"]))
+        touched = touched_by.get((o, h), Counter())
         report = (s.get("synthesis") or {}).get("parts") or {}
         cell = out.setdefault(o, {}).setdefault(h, {})
         for p in parts[o]:

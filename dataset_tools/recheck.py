@@ -23,26 +23,24 @@ from .build import int_at_least
 from .synth.dataset import load_dataset
 
 
-def recheck_rows(rows: list, per_hand: int = 20, seed: int = 0) -> dict:
-    """Re-simulate `per_hand` random kept grasps of each hand in fresh envs. `rows` are dataset rows
-    (dicts with grasp_id, hand, object_id, grasp) or `GraspRecord`s; returns per hand n, success, failures."""
+def recheck_grasps(grasps: list[tuple[str, str, Grasp]], per_hand: int = 20, seed: int = 0) -> dict:
+    """Re-simulate `per_hand` random kept grasps of each hand in fresh envs. `grasps`: (grasp_id,
+    object_id, Grasp) in dataset order; returns per hand n, success, failures."""
     if per_hand < 1 or seed < 0:
         raise ValueError(f"per_hand must be >= 1 and seed >= 0, got {per_hand}, {seed}")
-    get = (lambda r, k: r[k]) if rows and isinstance(rows[0], dict) else getattr
     rng = np.random.default_rng(seed)
     out = {}
-    for hand in sorted({get(r, "hand") for r in rows}):
-        pool = [r for r in rows if get(r, "hand") == hand]
+    for hand in sorted({g.hand for _, _, g in grasps}):
+        pool = [item for item in grasps if item[2].hand == hand]
         sample = [pool[i] for i in sorted(rng.choice(len(pool), size=min(per_hand, len(pool)), replace=False))]
         failures = []
-        for rec in tqdm(sample, desc=f"recheck {hand}"):
-            env = MultiGraspEnv(hand=hand, objects=[get(rec, "object_id")], metrics=None)
+        for grasp_id, object_id, grasp in tqdm(sample, desc=f"recheck {hand}"):
+            env = MultiGraspEnv(hand=hand, objects=[object_id], metrics=None)
             env.reset(seed=0)
-            grasp = Grasp.from_vector(hand, rec["grasp"]) if isinstance(rec, dict) else rec.grasp
             _, reward, _, _, info = env.step(grasp)
             env.close()
             if reward != 1.0:
-                failures.append({"grasp_id": get(rec, "grasp_id"), "lift_height": info["lift_height"],
+                failures.append({"grasp_id": grasp_id, "lift_height": info["lift_height"],
                                  "drift": info["drift"], "max_penetration": info["max_penetration"]})
         out[hand] = {"n": len(sample), "success": (len(sample) - len(failures)) / max(1, len(sample)),
                      "failures": failures}
@@ -50,10 +48,10 @@ def recheck_rows(rows: list, per_hand: int = 20, seed: int = 0) -> dict:
 
 
 def recheck(root: str | Path, per_hand: int = 20, seed: int = 0) -> dict:
-    """`recheck_rows` on a finished dataset's grasps; writes DIR/recheck.json."""
-    if per_hand < 1 or seed < 0:
+    """`recheck_grasps` on a finished dataset's grasps; writes DIR/recheck.json."""
+    if per_hand < 1 or seed < 0:  # before loading the dataset
         raise ValueError(f"per_hand must be >= 1 and seed >= 0, got {per_hand}, {seed}")
-    out = recheck_rows(load_dataset(root).grasps, per_hand, seed)
+    out = recheck_grasps([(g.grasp_id, g.object_id, g.grasp) for g in load_dataset(root).grasps], per_hand, seed)
     atomic_write_json(Path(root) / "recheck.json", out)
     return out
 

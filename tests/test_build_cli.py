@@ -200,7 +200,7 @@ def _shard_or_die_once(object_id, hand, k, seed, out, params):
         marker.write_text("")
         os._exit(1)
     stats = {"object_id": object_id, "hand": hand, "n_kept": 1}
-    (Path(out) / "shards" / B.shard_name(object_id, hand)).with_suffix(".json").write_text(json.dumps(stats))
+    B.shard_path(out, object_id, hand, ".json").write_text(json.dumps(stats))
     return stats
 
 

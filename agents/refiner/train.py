@@ -127,6 +127,9 @@ def train_objects(args: Args) -> list[str]:
     return sorted(pool[: args.n_objects])
 
 
+BATCH_KEYS = ("points", "state", "u", "logp", "value", "reward")  # one PPO sample: what both collectors store
+
+
 class RefineWrapper:
     """Picklable `make_vec` wrapper: env -> Collector(RefineEnv) with the bases built inside the worker."""
 
@@ -166,8 +169,7 @@ class Collector(gym.Wrapper):
         """n episodes with `weights`, exploration noise seeded by (seed, rank): arrays as `collect` batches them."""
         torch.manual_seed(seed + self.rank)
         self.policy.load_state_dict(weights)
-        keys = ("points", "state", "u", "logp", "value", "reward")
-        buf, results = {k: [] for k in keys}, []
+        buf, results = {k: [] for k in BATCH_KEYS}, []
         for _ in range(n):
             if self.obs is None:
                 self.reset()
@@ -176,7 +178,7 @@ class Collector(gym.Wrapper):
                 dist, value = self.policy.distribution(points, state)
                 u = dist.sample()
             _, reward, _, _, info = self.step(torch.tanh(u)[0].numpy())
-            for k, v in zip(keys, (points, state, u, log_prob(dist, u), value, torch.tensor([reward], dtype=torch.float32))):
+            for k, v in zip(BATCH_KEYS, (points, state, u, log_prob(dist, u), value, torch.tensor([reward], dtype=torch.float32))):
                 buf[k].append(v)
             results.append({"hand": info["hand"], "proposer": info["proposer"], "success": bool(info["success"]),
                             "reward": float(reward)})
@@ -245,8 +247,7 @@ def collect_in_workers(envs, policy, args: Args, update: int):
 
 def collect(envs, policy, obs, args: Args):
     """num_steps vector steps with the stochastic policy; returns (batch, next obs, per-grasp results)."""
-    keys = ("points", "state", "u", "logp", "value", "reward")
-    buf = {k: [] for k in keys}
+    buf = {k: [] for k in BATCH_KEYS}
     results = []
     for _ in range(args.num_steps):
         points, state = to_tensors(obs)
@@ -260,7 +261,7 @@ def collect(envs, policy, obs, args: Args):
         for e in range(args.num_envs):
             results.append({"hand": final["hand"][e], "base": args.bases[int(final["proposer"][e])],
                             "success": bool(final["success"][e]), "reward": float(reward[e])})
-        for k, v in zip(keys, (points, state, u, logp, value, torch.as_tensor(reward, dtype=torch.float32))):
+        for k, v in zip(BATCH_KEYS, (points, state, u, logp, value, torch.as_tensor(reward, dtype=torch.float32))):
             buf[k].append(v)
         obs = obs_next
     return {k: torch.cat(v) for k, v in buf.items()}, obs, results
