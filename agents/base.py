@@ -124,15 +124,22 @@ def make_agent(name: str, checkpoint: str | Path | None = None, **kwargs) -> Age
         path = Path(checkpoint)
         if not path.exists():
             raise FileNotFoundError(f"agent {name!r}: checkpoint {str(path)!r} does not exist")
-        return cls.load(path, **kwargs)
+        return _with_named_options(name, cls, cls.load, path, **kwargs)
+    return _with_named_options(name, cls, cls, **kwargs)
+
+
+def _with_named_options(name: str, cls: type, build, *args, **kwargs) -> Agent:
+    """build(*args, **kwargs); an option the agent does not take is a ValueError listing the ones it does."""
     try:
-        return cls(**kwargs)
-    except TypeError as e:  # an option the agent does not have: name them all
+        return build(*args, **kwargs)
+    except TypeError as e:
         if "unexpected keyword argument" not in str(e):
             raise
         import inspect
 
-        opts = [p for p in inspect.signature(cls.__init__).parameters if p != "self" and not p.startswith("_")]
+        params = inspect.signature(cls.__init__).parameters.values()
+        opts = [p.name for p in params if p.name not in ("self", "model", "config", "checkpoint")
+                and not p.name.startswith("_") and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)]
         raise ValueError(f"agent {name!r}: {e}; its options: {opts}") from e
 
 

@@ -78,6 +78,8 @@ def test_unknown_agent_and_bad_arguments_are_clear():
         make_agent("retrieval")
     with pytest.raises(ValueError, match="checkpoint"):
         make_agent("cvae")
+    with pytest.raises(ValueError, match=r"agent 'cvae'.*'bogus'.*its options: \[.*'seed'"):  # the checkpoint path too
+        make_agent("cvae", checkpoint="agents/checkpoints/cvae_v0h", bogus=1)
 
 
 def test_missing_checkpoints_are_clear(tmp_path):

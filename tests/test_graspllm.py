@@ -137,6 +137,26 @@ def test_flags_drop_the_hand_and_scale_tokens(ds):
     assert m.decode_bins(tokens, s, "Grasp it.", "panda", "ar").shape == (7,)
 
 
+def test_plain_text_bins_flag_writes_decimal_numbers_and_decodes_valid_grasps(ds):
+    """bin_tokens=False (the paper's "w/o grasp bin token"): the bins are decimal text in the base
+    vocabulary, and the constrained decoder still spells exactly D numbers in [0, n_bins)."""
+    m = GraspLLM(get_config("tiny", bin_tokens=False), ds.bounds)
+    assert len(m.vocab) == len(HANDS) + 1  # hand tokens + <scale>, no bin tokens
+    seq = build_sets(m, ds, None)["stage1"][0]
+    pos, hand, bins = seq.grasps[0]
+    text = m.tok.decode(seq.ids[pos + 1:pos + 1 + 200])
+    assert text.startswith(" ".join(map(str, bins)))
+    assert all(seq.labels[pos + 1 + k] == seq.ids[pos + 1 + k] for k in range(len(bins)))
+    obs = obs_of("cube_6cm", "allegro")
+    tokens, s = m.point_tokens(obs["points"], obs["scale"])
+    gen = torch.Generator().manual_seed(0)
+    for hand in HANDS:
+        for temp in (0.0, 1.0, 5.0):
+            b = m.decode_bins(tokens, s, "Grasp it.", hand, "ar", temperature=temp, generator=gen)
+            assert b.shape == (get_hand(hand).grasp_dim,) and b.min() >= 0 and b.max() < m.cfg.n_bins
+            Grasp.from_vector(hand, m.binner.decode(hand, b)).validated()
+
+
 def test_tiny_config_trains_and_loss_falls(trained):
     out, summary = trained
     log = json.loads((out / "train_log.json").read_text())

@@ -3,7 +3,7 @@
 Every number with its reason. The CPU recipe is shaped by measured speed: SmolLM2-135M forward +
 backward at ~135 tokens/s on 2 cores with all 30 layers (RESEARCH.md section 6); 8 layers + LoRA
 measured ~440 tokens/s on ONE core here, so it truncates the LLM, keeps 64 point tokens (paper: 512),
-uses short prompts (no system prompt) and time-boxes each stage on a subset of conversations.
+uses short prompts (no system prompt) and caps each stage's steps on a subset of conversations.
 """
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ class GraspLLMConfig:
     n_bins: int = 384  # paper's default (ablation 256 / 512)
     hand_token: bool = True  # ablation flag: the answer carries <hand:X> before the bins
     scale_token: bool = True  # ablation flag: <scale> token carrying the cloud's normalisation factor
+    bin_tokens: bool = True  # ablation flag: False writes the bins as decimal text ("12 305 7") in the base
+    # vocabulary, the paper's "w/o grasp bin token" (no bin tokens are added then)
     adaptor_hidden: int = 0  # 0 = the LLM width (LLaVA-1.5's 2-layer MLP projector)
     parallel_dim: int = 64  # width of the one-pass decoder's per-dimension queries / bin codes
     lora_rank: int = 16  # LoRA on all attention + MLP projections in stage 2 (0 = no LoRA: adaptor only)
@@ -33,12 +35,14 @@ class GraspLLMConfig:
     stage2_epochs: float = 3.0  # paper
     stage1_minutes: float = 0.0  # time box per stage (0 = none); the CPU recipe stops at whichever comes first
     stage2_minutes: float = 0.0
+    stage1_max_steps: int = 0  # optimiser-step cap per stage (0 = none): unlike a time box, the same on a loaded machine
+    stage2_max_steps: int = 0
     stage1_max_conversations: int = 0  # subset of single-round grasp conversations (0 = all)
     stage2_max_conversations: int = 0  # subset of all conversation types (0 = all)
     batch_size: int = 8
     max_len: int = 320  # tokens; longer conversations are cut at a turn boundary
     parallel_weight: float = 1.0  # weight of the one-pass decoder's loss next to next-token CE
-    warmup_steps: int = 5  # linear warm-up; short because a time-boxed CPU stage has ~100 steps
+    warmup_steps: int = 5  # linear warm-up; short because a CPU stage has ~150-250 steps
     weight_decay: float = 0.0
     seed: int = 0
     threads: int = 1  # torch threads (5 engineers share 2 cores)
@@ -53,7 +57,9 @@ CONFIGS: dict[str, GraspLLMConfig] = {
     "tiny": GraspLLMConfig(llm="tiny", n_layers=0, n_last=0, encoder="", n_bins=64, lora_rank=4, lora_alpha=8, parallel_dim=16,
                            stage1_lr=3e-3, stage2_lr=3e-3, stage1_epochs=15, stage2_epochs=15, batch_size=8,
                            warmup_steps=2, save_every=1000, val_conversations=8),
-    "cpu": GraspLLMConfig(stage1_epochs=1, stage2_epochs=1, stage1_minutes=5, stage2_minutes=14,
+    # stage 2 stops at 258 steps: where the 14-minute box stopped the v1 run of the committed checkpoint
+    # (cpu_mix_v1); a step cap makes the ablations see the same data however loaded the machine is
+    "cpu": GraspLLMConfig(stage1_epochs=1, stage2_epochs=1, stage1_max_steps=150, stage2_max_steps=258,
                           stage1_max_conversations=1200, stage2_max_conversations=2400),
     # Paper section 5.2: full depth, 3 + 3 epochs, all data; full fine-tuning is replaced by LoRA r=64
     # (the paper fine-tunes Vicuna-7B fully; with a 135M model either fits a GPU). Needs an encoder

@@ -36,9 +36,9 @@ class Formatter:
     """Builds training sequences and inference prompts with one tokenizer, vocab, binner and flags."""
 
     def __init__(self, tok, vocab: Vocab, binner: GraspBinner, n_point_tokens: int,
-                 hand_token: bool = True, scale_token: bool = True):
+                 hand_token: bool = True, scale_token: bool = True, bin_tokens: bool = True):
         self.tok, self.vocab, self.binner, self.G = tok, vocab, binner, n_point_tokens
-        self.hand_token, self.scale_token = hand_token, scale_token
+        self.hand_token, self.scale_token, self.bin_tokens = hand_token, scale_token, bin_tokens
 
     def text(self, s: str) -> list[int]:
         return list(self.tok.encode(s, add_special_tokens=False)) if s else []
@@ -50,9 +50,10 @@ class Formatter:
         return ids + self.text(question.replace("<point>", "").strip() + "<|im_end|>\n<|im_start|>assistant\n")
 
     def grasp_ids(self, hand: str, vector) -> tuple[list[int], list[int]]:
-        """(ids of an answer's grasp: [hand token] + bins, the bins)."""
+        """(ids of an answer's grasp: [hand token] + bins, the bins); bins as bin tokens or as decimal text."""
         bins = self.binner.encode(hand, vector)
-        return ([self.vocab.hand(hand)] if self.hand_token else []) + [self.vocab.bin(b) for b in bins], bins
+        body = [self.vocab.bin(b) for b in bins] if self.bin_tokens else self.text(" ".join(map(str, bins)))
+        return ([self.vocab.hand(hand)] if self.hand_token else []) + body, bins
 
     def conversation(self, conv, vectors: dict, max_len: int) -> Sequence:
         """`conv`: a dataset Conversation; `vectors`: grasp_id -> (hand, vector)."""

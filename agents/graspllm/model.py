@@ -2,8 +2,9 @@
 
 The special tokens live in their own embedding table (`new_emb`, tied as output rows, as SmolLM2 ties
 its embeddings), so the base vocabulary and tokenizer stay untouched and only the new rows train.
-Two decoders, both always valid (exactly the hand's number of bins, only bin tokens):
-- `decode="ar"` (paper): greedy next-token decoding with a KV cache, logits restricted to bin tokens;
+Two decoders, both always valid (exactly the hand's number of bins, each in [0, n_bins)):
+- `decode="ar"` (paper): greedy next-token decoding with a KV cache, logits restricted to bin tokens
+  (with `bin_tokens=False`, to digits and spaces that spell exactly D numbers below n_bins);
 - `decode="parallel"` (beyond the paper): ONE forward pass of the prompt; a head on the hidden state at
   the hand token predicts every dimension's bin at once (trained jointly, `parallel_weight`).
 """
@@ -50,8 +51,11 @@ class GraspLLM(nn.Module):
         self.llm, self.tok = llm if llm is not None else load_llm(cfg.llm, cfg.n_layers, cfg.seed, cfg.n_last)
         self.binner = GraspBinner(bounds, cfg.n_bins)
         base_vocab = self.llm.get_input_embeddings().weight.shape[0]
-        self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins)
-        self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token)
+        self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins if cfg.bin_tokens else 0)
+        self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token,
+                             cfg.bin_tokens)
+        if not cfg.bin_tokens:
+            self.digit_ids, self.sep_id = self._number_token_ids()
         H = self.llm.config.hidden_size
         hid = cfg.adaptor_hidden or H
         self.adaptor = nn.Sequential(nn.Linear(encoder.cfg.width, hid), nn.GELU(), nn.Linear(hid, H))
@@ -80,6 +84,13 @@ class GraspLLM(nn.Module):
         """Stage 1's trainable set: adaptor, scale MLP, special-token rows, one-pass decoder head."""
         return [*self.adaptor.parameters(), *self.scale_mlp.parameters(), *self.new_emb.parameters(),
                 *self.par_query.parameters(), self.par_codes]
+
+    def _number_token_ids(self) -> tuple[list[int], int]:
+        pieces = [self.fmt.text(str(d)) for d in range(10)] + [self.fmt.text(" ")]
+        if any(len(p) != 1 for p in pieces):
+            raise ValueError("bin_tokens=False needs a tokenizer with one token per digit and one for ' ' "
+                             "(SmolLM2's and the byte tokenizer have them)")
+        return [p[0] for p in pieces[:10]], pieces[10][0]
 
     def lora_params(self) -> list[nn.Parameter]:
         return [p for n, p in self.llm.named_parameters() if "lora_" in n]
@@ -172,15 +183,47 @@ class GraspLLM(nn.Module):
             return self._pick(lg, temperature, generator).numpy()
         if decode != "ar":
             raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
-        cache = DynamicCache()
-        h, cache = self.hidden(x, cache=cache)
+        h, cache = self.hidden(x, cache=DynamicCache())
+        return np.array(self._ar_bins(h, cache, D, temperature, generator)[0], dtype=np.int64)
+
+    def _ar_bins(self, h, cache, D: int, temperature: float = 0.0, generator=None) -> tuple[list[int], torch.Tensor, object]:
+        """D bins decoded after the hidden states h (1, T, H): (bins, last hidden states, cache)."""
+        if not self.cfg.bin_tokens:
+            return self._ar_text_bins(h, cache, D, temperature, generator)
         out = []
         for _ in range(D):
             b = self._pick(self.bin_logits(h[:, -1]), temperature, generator)  # (1,)
             out.append(int(b[0]))
-            nxt = self.new_emb(b + (self.vocab.bin0 - self.vocab.base_vocab))[:, None]
-            h, cache = self.hidden(nxt, cache=cache)
-        return np.array(out, dtype=np.int64)
+            h, cache = self.hidden(self.new_emb(b + (self.vocab.bin0 - self.vocab.base_vocab))[:, None], cache=cache)
+        return out, h, cache
+
+    def _ar_text_bins(self, h, cache, D: int, temperature: float, generator) -> tuple[list[int], torch.Tensor, object]:
+        """Bins as decimal text ("12 305 7"), constrained to exactly D numbers in [0, n_bins): digits that
+        keep the number below n_bins (none after a leading 0), a space between numbers; the last number
+        ends at the first non-digit the model picks (that token is not fed)."""
+        out, cur, W = [], "", self.out_weight()
+        while True:
+            last = len(out) == D - 1
+            digits = [self.digit_ids[d] for d in range(10) if cur != "0" and int(cur + str(d)) < self.cfg.n_bins]
+            if cur and not digits and last:
+                return out + [int(cur)], h, cache
+            logits = h[0, -1] @ W.T
+            allowed = torch.zeros_like(logits, dtype=torch.bool)
+            if cur and last:  # any non-digit ends the grasp
+                allowed[:] = True
+                allowed[self.digit_ids] = False
+            elif cur:
+                allowed[self.sep_id] = True
+            allowed[digits] = True
+            t = int(self._pick(logits.masked_fill(~allowed, -float("inf"))[None], temperature, generator)[0])
+            if t in self.digit_ids:
+                cur += str(self.digit_ids.index(t))
+            elif last:
+                return out + [int(cur)], h, cache
+            else:
+                out.append(int(cur))
+                cur = ""
+            h, cache = self.hidden(self.llm.get_input_embeddings()(torch.tensor([[t]])), cache=cache)
 
     @staticmethod
     def _pick(logits: torch.Tensor, temperature: float, generator) -> torch.Tensor:
@@ -226,11 +269,7 @@ class GraspLLM(nn.Module):
             if nxt in hand_ids:
                 hand = hand_ids[nxt]
                 h, cache = self.hidden(self.new_emb(torch.tensor([[nxt - V0]])), cache=cache)
-                bins = []
-                for _ in range(self.binner.dim(hand)):
-                    b = int(self.bin_logits(h[0, -1]).argmax())
-                    bins.append(b)
-                    h, cache = self.hidden(self.new_emb(torch.tensor([[b + bin0 - V0]])), cache=cache)
+                bins, h, cache = self._ar_bins(h, cache, self.binner.dim(hand))
                 grasps.append((hand, self.binner.decode(hand, bins)))
                 out.append(("grasp", hand, grasps[-1][1]))
                 continue

@@ -76,10 +76,11 @@ def evaluate(model: GraspLLM, seqs: list, cache: dict, bs: int) -> dict:
             "val_parallel_bin_acc": tot["par_hits"] / max(tot["par_n"], 1), "val_conversations": tot["n"]}
 
 
-def run_stage(model, name, seqs, params, lr, epochs, minutes, cache, state, out: Path) -> dict:
+def run_stage(model, name, seqs, params, lr, epochs, minutes, max_steps, cache, state, out: Path) -> dict:
     cfg = model.cfg
     bs = cfg.batch_size
     total = max(1, math.ceil(epochs * len(seqs) / bs))
+    total = min(total, max_steps) if max_steps else total
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / max(cfg.warmup_steps, 1)))
     st = state.setdefault(name, {"step": 0, "cpu": 0.0, "wall": 0.0, "tokens": 0, "done": False})
@@ -188,10 +189,10 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
     print(f"data: {', '.join(f'{k} {len(v)} conversations / {n_tok[k]} tokens' for k, v in sets.items())}")
     if cfg.stage1:
         run_stage(model, "stage1", sets["stage1"], model.head_params(), cfg.stage1_lr, cfg.stage1_epochs,
-                  cfg.stage1_minutes, cache, state, out)
+                  cfg.stage1_minutes, cfg.stage1_max_steps, cache, state, out)
     model.enable_lora()
     run_stage(model, "stage2", sets["stage2"], model.head_params() + model.lora_params(), cfg.stage2_lr,
-              cfg.stage2_epochs, cfg.stage2_minutes, cache, state, out)
+              cfg.stage2_epochs, cfg.stage2_minutes, cfg.stage2_max_steps, cache, state, out)
     summary = {"config_name": config, "data": str(data), "hands": hands or sorted(bounds),
                "data_size": {k: {"conversations": len(v), "tokens": n_tok[k]} for k, v in sets.items()},
                "train_grasps": len([g for g in ds.grasps if g.split == "train" and (hands is None or g.hand in hands)]),
