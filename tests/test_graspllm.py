@@ -233,3 +233,20 @@ def test_chat_constrains_every_grasp_it_writes(ds):
     assert seq.ids[:len(u) + len(a)] == u + a
     with pytest.raises(ValueError, match="alternate"):
         m.chat(o["points"], o["scale"], ["a", "b"])
+
+
+@pytest.mark.slow
+def test_ablations_train_each_flag_with_one_budget_and_score_it(tmp_path):
+    """agents.graspllm.ablate: each variant = the recipe + one flag, the same step caps, scored by agents.evaluate."""
+    from agents.graspllm.ablate import main as ablate
+
+    rows = ablate(["--config", "tiny", "--data", FIXTURE, "--out", str(tmp_path), "--variants", "full", "no_bin_tokens",
+                   "--stage1-steps", "2", "--stage2-steps", "3", "--limit", "1", "--split", "train", "--jobs", "1"])
+    assert [r["name"] for r in rows] == ["full", "no_bin_tokens"]
+    for r in rows:
+        assert r["train"]["stage1"]["step"] == 2 and r["train"]["stage2"]["step"] == 3
+        assert r["test"]["n"] == 3  # one sample per hand, judged in physics
+    cfg = json.loads((tmp_path / "no_bin_tokens" / "config.json").read_text())["config"]
+    assert cfg["bin_tokens"] is False and cfg["stage2_max_steps"] == 3
+    md = (tmp_path / "ablations.md").read_text()
+    assert "| no_bin_tokens | bin_tokens=false |" in md and "n/a (text)" in md

@@ -49,13 +49,13 @@ def run_variant(name: str, a: argparse.Namespace) -> dict:
     py = [sys.executable, "-m"]
     t0 = time.time()
     if not (ckpt / "summary.json").exists():
-        cmd = py + ["agents.graspllm.train", "--config", "cpu", "--data", a.data, "--out", str(ckpt),
+        cmd = py + ["agents.graspllm.train", "--config", a.config, "--data", a.data, "--out", str(ckpt),
                     "--set", *[f"{k}={flag(v)}" for k, v in sets.items()]]
         with open(ckpt / "train.log", "a") as log:
             subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
     if not (run / "summary.json").exists():
         cmd = py + ["agents.evaluate", "--agent", "graspllm", "--checkpoint", str(ckpt), "--dataset", a.data,
-                    "--split", "test", "--limit", str(a.limit), "--name", f"graspllm {name}", "--out", str(run),
+                    "--split", a.split, "--limit", str(a.limit), "--name", f"graspllm {name}", "--out", str(run),
                     "--no-progress"]
         with open(ckpt / "eval.log", "a") as log:
             subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True)
@@ -89,24 +89,27 @@ def table(rows: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="dataset folder")
     ap.add_argument("--out", required=True, help="folder for the variants' checkpoints and scored runs")
+    ap.add_argument("--config", default="cpu", help="the recipe every variant starts from (tiny: tests)")
+    ap.add_argument("--split", default="test", help="split the variants are scored on")
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--stage1-steps", type=int, default=STAGE1_STEPS)
     ap.add_argument("--stage2-steps", type=int, default=STAGE2_STEPS)
     ap.add_argument("--limit", type=int, default=LIMIT, help="test samples per hand")
     ap.add_argument("--jobs", type=int, default=2, help="variants at a time (one core each)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     with ThreadPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(lambda n: run_variant(n, a), a.variants))
     out = Path(a.out)
     atomic_write_json(out / "ablations.json", rows)
     md = (f"Budget per variant: stage 1 {a.stage1_steps} steps, stage 2 {a.stage2_steps} steps (batch 8); "
-          f"test: {a.limit} samples per hand of `{a.data}`.\n\n" + table(rows))
+          f"scored on {a.limit} {a.split}-split samples per hand of `{a.data}`.\n\n" + table(rows))
     (out / "ablations.md").write_text(md)
     print(md)
+    return rows
 
 
 if __name__ == "__main__":
