@@ -164,3 +164,44 @@ def test_sb3_example_trains_on_the_wrapped_env():
     out = subprocess.run([sys.executable, str(script), "--steps", "128"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "success" in out.stdout and "before" in out.stdout and "after 128 grasps" in out.stdout
+
+
+def test_gate_learns_which_proposals_hold_and_the_refined_agent_keeps_those(tmp_path):
+    """agents/refiner/gate.py on physics verdicts: reference grasps (hold) and the same grasps 15 cm off
+    (fail); a gated Refined agent leaves a proposal the gate trusts as it is and refines the others."""
+    import json
+
+    from agents.refiner.gate import GateArgs, load_gate, train_gate
+
+    records = []
+    for hand in HANDS:
+        obj, g = good_grasps()[hand]
+        env = gym.make(mg_env.env_id(hand, obj), metrics=None)
+        env.reset(seed=0)
+        for shift in ([0, 0, 0], [0.15, 0, 0], [0, 0.15, 0], [0, 0, 0.15]):
+            moved = type(g)(g.hand, g.position + np.array(shift), g.rotation, g.joints)
+            info = env.step(moved)[4]
+            assert info["success"] == (shift == [0, 0, 0]), info["failure"]  # physics' verdict, not assumed
+            records.append({"object": obj, "hand": hand, "grasp": moved.to_vector().tolist(), "success": info["success"]})
+        env.close()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    summary = train_gate(GateArgs(runs=(str(run),), out=str(tmp_path / "gate"), holdout=0.0, epochs=200))
+    assert summary["samples"] == 12 and summary["held_rate"] == 0.25 and summary["fit_auc"] == 1.0
+    gate = load_gate(tmp_path / "gate")
+
+    obj, g = good_grasps()["allegro"]
+    obs, _ = gym.make(mg_env.env_id("allegro", obj), metrics=None).reset(seed=0)
+    policy = RefinerPolicy()
+    with torch.no_grad():
+        policy.mean.bias.fill_(1.0)  # a refiner that always moves the grasp
+    base = make_agent("reference")
+    kept = Refined(base, policy, gate=gate).act(obs)
+    np.testing.assert_allclose(kept.to_vector(), base.act(obs).to_vector())  # trusted: not refined
+    moved = Refined(base, policy, gate=gate, gate_threshold=1.0).act(obs)  # nothing is trusted
+    assert np.abs(moved.to_vector() - kept.to_vector()).max() > 1e-3
+    with pytest.raises(ValueError, match="gate_threshold"):
+        Refined(base, policy, gate=gate, gate_threshold=1.5)
+    with pytest.raises(FileNotFoundError, match="gate.pt"):
+        load_gate(tmp_path)

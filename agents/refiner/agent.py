@@ -6,7 +6,8 @@
 From the evaluation command: `--agent refined --agent-arg base=retrieval --agent-arg
 base_args='{"dataset": "D"}' --agent-arg refiner=FOLDER` (or `base_checkpoint=FOLDER` for a
 trained base such as the cvae). The refiner applies the deterministic residual tanh(mean), so the
-refined agent is as deterministic as its base.
+refined agent is as deterministic as its base. With `gate=FOLDER` (agents/refiner/gate.py) a proposal
+is refined only when the gate's P(it holds as it is) is below `gate_threshold`.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from mg_env.grasp import Grasp
 
 from ..base import Agent, make_agent, register_agent
 from .features import REFINER_HANDS, apply_residual, refiner_features
+from .gate import HoldGate, load_gate
 from .policy import RefinerPolicy
 
 
@@ -38,16 +40,23 @@ def load_refiner(path: str | Path) -> RefinerPolicy:
 class Refined(Agent):
     """A base agent's proposal plus the refiner's bounded residual. Options (from the command line):
     base (agent name), base_args (its options, a dict), base_checkpoint (its folder), refiner
-    (a refiner checkpoint folder)."""
+    (a refiner checkpoint folder), gate (a gate checkpoint folder: refine only the proposals it expects
+    to fail), gate_threshold (0.5: refine where P(hold) < this; in [0, 1])."""
 
     def __init__(self, base: Agent | str = "retrieval", refiner: RefinerPolicy | str | Path | None = None,
-                 base_args: dict | None = None, base_checkpoint: str | None = None):
+                 base_args: dict | None = None, base_checkpoint: str | None = None,
+                 gate: HoldGate | str | Path | None = None, gate_threshold: float = 0.5):
         if isinstance(base, str):
             base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
         if refiner is None:
             raise ValueError("refined agent needs refiner=FOLDER (a checkpoint of agents.refiner.train)")
         self.base = base
         self.refiner = refiner if isinstance(refiner, RefinerPolicy) else load_refiner(refiner)
+        if not 0.0 <= float(gate_threshold) <= 1.0:
+            raise ValueError(f"refined agent: gate_threshold must be in [0, 1], got {gate_threshold}")
+        self.gate = gate if gate is None or isinstance(gate, HoldGate) else load_gate(gate)
+        self.gate_threshold = float(gate_threshold)
+        self.n_refined = 0
         self.hands = tuple(h for h in REFINER_HANDS if base.supports(h))
         self.name = f"{base.name}+refiner"
         self.t_refine = 0.0
@@ -67,9 +76,13 @@ class Refined(Agent):
         points = torch.as_tensor(np.stack([f["points"] for f in feats]))
         state = torch.as_tensor(np.stack([f["state"] for f in feats]))
         residual = self.refiner.residual(points, state).numpy()
-        out = [apply_residual(g, r) for g, r in zip(proposals, residual)]
+        refine = np.ones(len(proposals), bool)
+        if self.gate is not None:
+            refine = self.gate.p_hold(points, state).numpy() < self.gate_threshold
+        self.n_refined += int(refine.sum())
+        out = [apply_residual(g, r) if k else g for g, r, k in zip(proposals, residual, refine)]
         self.t_refine += time.process_time() - t
         return out
 
     def stats(self) -> dict:
-        return {**self.base.stats(), "refine_cpu_s": self.t_refine}
+        return {**self.base.stats(), "refine_cpu_s": self.t_refine, "refined": self.n_refined}

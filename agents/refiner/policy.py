@@ -23,13 +23,23 @@ WIDTH = 256  # MLP width: ~0.15 M parameters, trains at thousands of samples per
 INIT_STD = 0.1
 
 
-class RefinerPolicy(nn.Module):
-    def __init__(self, init_std: float = INIT_STD):
+class ProposalNet(nn.Module):
+    """features.refiner_features -> a WIDTH vector: max-pooled PointNet of the local points + the state."""
+
+    def __init__(self):
         super().__init__()
         self.point_net = nn.Sequential(nn.Linear(3, 64), nn.ReLU(), nn.Linear(64, POINT_WIDTH), nn.ReLU(),
                                        nn.Linear(POINT_WIDTH, POINT_WIDTH))
         self.trunk = nn.Sequential(nn.Linear(POINT_WIDTH + STATE_DIM, WIDTH), nn.ReLU(),
                                    nn.Linear(WIDTH, WIDTH), nn.ReLU())
+
+    def forward(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.trunk(torch.cat([self.point_net(points).max(dim=1).values, state], dim=1))
+
+
+class RefinerPolicy(ProposalNet):
+    def __init__(self, init_std: float = INIT_STD):
+        super().__init__()
         self.mean = nn.Linear(WIDTH, len(REFINER_HANDS) * ACTION_DIM)  # one block per hand
         nn.init.zeros_(self.mean.weight)  # the untrained refiner is the identity (its gradient is not zero)
         nn.init.zeros_(self.mean.bias)
@@ -38,8 +48,7 @@ class RefinerPolicy(nn.Module):
 
     def forward(self, points: torch.Tensor, state: torch.Tensor):
         """(mean of u, log std of u, value) for a batch; hand = argmax of the state's one-hot."""
-        h = self.point_net(points).max(dim=1).values
-        z = self.trunk(torch.cat([h, state], dim=1))
+        z = ProposalNet.forward(self, points, state)
         hand = state[:, : len(REFINER_HANDS)].argmax(dim=1)
         mean = self.mean(z).view(-1, len(REFINER_HANDS), ACTION_DIM)[torch.arange(len(z)), hand]
         return mean, self.log_std[hand].expand_as(mean), self.value(z).squeeze(1)

@@ -1,0 +1,152 @@
+"""The refiner's gate: the probability that a proposal holds as it is, so that only the proposals it
+expects to fail are refined (`Refined(..., gate=FOLDER, gate_threshold=t)`).
+
+Why: on v1 the refiner trained by PPO raises success on its train objects but lowers it on unseen
+ones, mostly by moving proposals that already held (docs/refiner.md). A gate keeps those as they are.
+
+Supervised on physics verdicts: the records of `agents.evaluate` runs of the base agent on TRAIN
+objects (each record: object, hand, the proposed grasp and env.step's success). It sees what the
+refiner sees (features.refiner_features of the proposal on the object's observed cloud).
+
+    python -m agents.refiner.gate --runs outputs/v1/train_retrieval_loo --out agents/checkpoints/gate_v1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mg_env.cache import atomic_write_json
+from mg_env.grasp import Grasp
+from mg_env.objects import load_asset
+
+from .features import refiner_features
+from .policy import WIDTH, ProposalNet
+
+
+@dataclass
+class GateArgs:
+    runs: tuple[str, ...] = ()  # agents.evaluate folders of the base agent on train objects
+    out: str = "agents/checkpoints/gate"
+    holdout: float = 0.2  # share of the train OBJECTS held out to pick the epoch (never the val/test split);
+    # 0: the fit loss picks it
+    epochs: int = 300  # full-batch epochs; the held-out loss picks the best one (a few hundred samples overfit fast)
+    lr: float = 1e-3  # Adam, the refiner's rate
+    weight_decay: float = 1e-4  # mild: the features are O(1)
+    seed: int = 0
+
+
+class HoldGate(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.features = ProposalNet()
+        self.logit = nn.Linear(WIDTH, 1)
+
+    def forward(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Logit of P(the proposal holds as it is)."""
+        return self.logit(self.features(points, state)).squeeze(1)
+
+    @torch.no_grad()
+    def p_hold(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self(points, state))
+
+
+def observed(object_id: str) -> dict:
+    """The cloud the env observes for an object (its seed-0 sample, as env.reset gives)."""
+    pc = load_asset(object_id).point_cloud()
+    return {"points": pc.points, "scale": np.array([pc.scale], np.float32)}
+
+
+def record_features(records: list[dict]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[str]]:
+    """(points, state, held, object ids) of evaluation records (their proposed grasps and verdicts)."""
+    feats, held, objs = [], [], []
+    clouds: dict[str, dict] = {}
+    for r in records:
+        obs = clouds.setdefault(r["object"], observed(r["object"]))
+        feats.append(refiner_features(obs, Grasp.from_vector(r["hand"], r["grasp"])))
+        held.append(float(r["success"]))
+        objs.append(r["object"])
+    return (torch.as_tensor(np.stack([f["points"] for f in feats])), torch.as_tensor(np.stack([f["state"] for f in feats])),
+            torch.tensor(held), objs)
+
+
+def auc(p: np.ndarray, y: np.ndarray) -> float:
+    """Area under the ROC curve (rank form); nan with one class only."""
+    pos, neg = p[y > 0.5], p[y <= 0.5]
+    if not len(pos) or not len(neg):
+        return float("nan")
+    return float((pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean())
+
+
+def train_gate(args: GateArgs) -> dict:
+    from ..evaluate import read_records
+
+    torch.manual_seed(args.seed)
+    records = [r for run in args.runs for r in read_records(Path(run) / "records.jsonl")]
+    if not records:
+        raise ValueError(f"gate: no records in {list(args.runs)} (agents.evaluate run folders)")
+    t0 = time.process_time()
+    points, state, held, objs = record_features(records)
+    rng = np.random.default_rng(args.seed)
+    names = sorted(set(objs))
+    n_out = int(round(args.holdout * len(names)))
+    out_objs = set(rng.choice(names, n_out, replace=False).tolist()) if n_out else set()
+    ho = torch.tensor([o in out_objs for o in objs])
+    pick = ho if ho.any() else ~ho  # no held-out objects: the fit loss picks the epoch
+    gate = HoldGate()
+    opt = torch.optim.Adam(gate.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    bce = nn.BCEWithLogitsLoss()
+    best = (float("inf"), None, 0)
+    for epoch in range(args.epochs):
+        gate.train()
+        loss = bce(gate(points[~ho], state[~ho]), held[~ho])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        gate.eval()
+        with torch.no_grad():
+            h = bce(gate(points[pick], state[pick]), held[pick]).item()
+        if h < best[0]:
+            best = (h, {k: v.clone() for k, v in gate.state_dict().items()}, epoch + 1)
+    gate.load_state_dict(best[1])
+    p = gate.p_hold(points, state).numpy()
+    y = held.numpy()
+    summary = {**asdict(args), "runs": list(args.runs), "samples": len(records), "objects": len(names),
+               "holdout_objects": len(out_objs), "held_rate": float(y.mean()), "best_epoch": best[2],
+               "selection_bce": best[0], "holdout_auc": auc(p[ho.numpy()], y[ho.numpy()]),
+               "fit_auc": auc(p[~ho.numpy()], y[~ho.numpy()]), "cpu_s": time.process_time() - t0}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(gate.state_dict(), out / "gate.pt")
+    atomic_write_json(out / "config.json", summary)
+    return summary
+
+
+def load_gate(path: str | Path) -> HoldGate:
+    path = Path(path)
+    if not (path / "gate.pt").exists():
+        raise FileNotFoundError(f"gate checkpoint {str(path)!r} has no gate.pt (train one: python -m agents.refiner.gate)")
+    gate = HoldGate()
+    gate.load_state_dict(torch.load(path / "gate.pt", weights_only=True))
+    return gate.eval()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    d = GateArgs()
+    ap.add_argument("--runs", nargs="+", required=True, help="agents.evaluate folders of the base agent on train objects")
+    ap.add_argument("--out", default=d.out)
+    for k in ("holdout", "epochs", "lr", "weight_decay", "seed"):
+        ap.add_argument(f"--{k.replace('_', '-')}", type=type(getattr(d, k)), default=getattr(d, k))
+    a = ap.parse_args()
+    print(json.dumps(train_gate(GateArgs(**{**vars(a), "runs": tuple(a.runs)})), indent=1))
+
+
+if __name__ == "__main__":
+    main()
