@@ -171,7 +171,7 @@ def test_gate_learns_which_proposals_hold_and_the_refined_agent_keeps_those(tmp_
     (fail); a gated Refined agent leaves a proposal the gate trusts as it is and refines the others."""
     import json
 
-    from agents.refiner.gate import GateArgs, load_gate, train_gate
+    from agents.refiner.gate import GateArgs, load_gate, select_threshold, train_gate
 
     records = []
     for hand in HANDS:
@@ -182,7 +182,8 @@ def test_gate_learns_which_proposals_hold_and_the_refined_agent_keeps_those(tmp_
             moved = type(g)(g.hand, g.position + np.array(shift), g.rotation, g.joints)
             info = env.step(moved)[4]
             assert info["success"] == (shift == [0, 0, 0]), info["failure"]  # physics' verdict, not assumed
-            records.append({"object": obj, "hand": hand, "grasp": moved.to_vector().tolist(), "success": info["success"]})
+            records.append({"id": f"{hand}{shift}", "object": obj, "hand": hand, "grasp": moved.to_vector().tolist(),
+                            "success": info["success"]})
         env.close()
     run = tmp_path / "run"
     run.mkdir()
@@ -190,6 +191,13 @@ def test_gate_learns_which_proposals_hold_and_the_refined_agent_keeps_those(tmp_
     summary = train_gate(GateArgs(runs=(str(run),), out=str(tmp_path / "gate"), holdout=0.0, epochs=200))
     assert summary["samples"] == 12 and summary["held_rate"] == 0.25 and summary["fit_auc"] == 1.0
     gate = load_gate(tmp_path / "gate")
+    # picking the threshold: a "refined" run that holds exactly where the base failed -> the gate routes each
+    # sample to the run that held (verdicts made up here: this checks the bookkeeping, physics judged above)
+    other = tmp_path / "refined_run"
+    other.mkdir()
+    (other / "records.jsonl").write_text("".join(json.dumps({**r, "success": not r["success"]}) + "\n" for r in records))
+    sel = select_threshold(gate, str(run), str(other))
+    assert sel["base_success"] == 0.25 and sel["refined_success"] == 0.75 and sel["gated_success"] == 1.0
 
     obj, g = good_grasps()["allegro"]
     obs, _ = gym.make(mg_env.env_id("allegro", obj), metrics=None).reset(seed=0)

@@ -21,7 +21,7 @@ from mg_env.grasp import Grasp
 
 from ..base import Agent, make_agent, register_agent
 from .features import REFINER_HANDS, apply_residual, refiner_features
-from .gate import HoldGate, load_gate
+from .gate import HoldGate, load_gate, stored_threshold
 from .policy import RefinerPolicy
 
 
@@ -41,17 +41,21 @@ class Refined(Agent):
     """A base agent's proposal plus the refiner's bounded residual. Options (from the command line):
     base (agent name), base_args (its options, a dict), base_checkpoint (its folder), refiner
     (a refiner checkpoint folder), gate (a gate checkpoint folder: refine only the proposals it expects
-    to fail), gate_threshold (0.5: refine where P(hold) < this; in [0, 1])."""
+    to fail), gate_threshold (refine where P(hold) < this, in [0, 1]; default: the threshold picked on
+    val and stored with the gate, else 0.5)."""
 
     def __init__(self, base: Agent | str = "retrieval", refiner: RefinerPolicy | str | Path | None = None,
                  base_args: dict | None = None, base_checkpoint: str | None = None,
-                 gate: HoldGate | str | Path | None = None, gate_threshold: float = 0.5):
+                 gate: HoldGate | str | Path | None = None, gate_threshold: float | None = None):
         if isinstance(base, str):
             base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
         if refiner is None:
             raise ValueError("refined agent needs refiner=FOLDER (a checkpoint of agents.refiner.train)")
         self.base = base
         self.refiner = refiner if isinstance(refiner, RefinerPolicy) else load_refiner(refiner)
+        if gate_threshold is None:
+            gate_threshold = stored_threshold(gate) if isinstance(gate, (str, Path)) else None
+            gate_threshold = 0.5 if gate_threshold is None else gate_threshold
         if not 0.0 <= float(gate_threshold) <= 1.0:
             raise ValueError(f"refined agent: gate_threshold must be in [0, 1], got {gate_threshold}")
         self.gate = gate if gate is None or isinstance(gate, HoldGate) else load_gate(gate)

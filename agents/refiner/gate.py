@@ -8,7 +8,13 @@ Supervised on physics verdicts: the records of `agents.evaluate` runs of the bas
 objects (each record: object, hand, the proposed grasp and env.step's success). It sees what the
 refiner sees (features.refiner_features of the proposal on the object's observed cloud).
 
-    python -m agents.refiner.gate --runs outputs/v1/train_retrieval_loo --out agents/checkpoints/gate_v1
+    python -m agents.refiner.gate --runs outputs/v1/train_retrieval_loo --out agents/checkpoints/gate_v1 \
+        --select outputs/v1/val_retrieval outputs/v1/val_retrieval_refiner_v1
+
+`--select BASE REFINED`: two evaluation runs on the same VAL samples, of the base and of the ungated
+refined agent; the gated agent's verdict on a sample is REFINED's where the gate refines, BASE's where it
+keeps the proposal (both agents are deterministic, so that is what a gated run would see), and the
+threshold with the highest val success is stored in the gate's config (`gate_threshold`).
 """
 from __future__ import annotations
 
@@ -128,6 +134,29 @@ def train_gate(args: GateArgs) -> dict:
     return summary
 
 
+THRESHOLDS = np.round(np.arange(0.05, 1.0, 0.05), 2)  # the grid --select scans
+
+
+def select_threshold(gate: HoldGate, base_run: str, refined_run: str) -> dict:
+    """Val success of the gated agent for each threshold (module docstring), and the best threshold."""
+    from ..evaluate import read_records
+
+    base = {r["id"]: r for r in read_records(Path(base_run) / "records.jsonl")}
+    refined = {r["id"]: r for r in read_records(Path(refined_run) / "records.jsonl")}
+    ids = sorted(set(base) & set(refined))
+    if not ids:
+        raise ValueError(f"gate: runs {base_run} and {refined_run} share no samples")
+    points, state, held, _ = record_features([base[i] for i in ids])
+    p = gate.p_hold(points, state).numpy()
+    b = np.array([base[i]["success"] for i in ids], float)
+    r = np.array([refined[i]["success"] for i in ids], float)
+    curve = {float(t): float(np.where(p < t, r, b).mean()) for t in THRESHOLDS}
+    best = max(curve, key=lambda t: (curve[t], -abs(t - 0.5)))  # ties: the threshold nearest 0.5
+    return {"samples": len(ids), "base_success": float(b.mean()), "refined_success": float(r.mean()),
+            "oracle_success": float(np.maximum(b, r).mean()), "auc": auc(p, b), "success_by_threshold": curve,
+            "gate_threshold": best, "gated_success": curve[best]}
+
+
 def load_gate(path: str | Path) -> HoldGate:
     path = Path(path)
     if not (path / "gate.pt").exists():
@@ -137,15 +166,28 @@ def load_gate(path: str | Path) -> HoldGate:
     return gate.eval()
 
 
+def stored_threshold(path: str | Path) -> float | None:
+    """The threshold --select picked on val for the gate at `path`, if any."""
+    cfg = Path(path) / "config.json"
+    return json.loads(cfg.read_text()).get("gate_threshold") if cfg.exists() else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     d = GateArgs()
     ap.add_argument("--runs", nargs="+", required=True, help="agents.evaluate folders of the base agent on train objects")
     ap.add_argument("--out", default=d.out)
+    ap.add_argument("--select", nargs=2, metavar=("BASE_RUN", "REFINED_RUN"), help="val runs to pick the threshold on")
     for k in ("holdout", "epochs", "lr", "weight_decay", "seed"):
         ap.add_argument(f"--{k.replace('_', '-')}", type=type(getattr(d, k)), default=getattr(d, k))
     a = ap.parse_args()
-    print(json.dumps(train_gate(GateArgs(**{**vars(a), "runs": tuple(a.runs)})), indent=1))
+    select = vars(a).pop("select")
+    summary = train_gate(GateArgs(**{**vars(a), "runs": tuple(a.runs)}))
+    if select:
+        summary["selection"] = select_threshold(load_gate(a.out), *select)
+        summary["gate_threshold"] = summary["selection"]["gate_threshold"]
+        atomic_write_json(Path(a.out) / "config.json", summary)
+    print(json.dumps(summary, indent=1))
 
 
 if __name__ == "__main__":
