@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(ROOT / "agents/graspllm/checkpoints/cpu_mix_v1"))
     ap.add_argument("--n", type=int, default=5, help="objects (x 3 hands) per decoder")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "bench/results/graspllm.json"), help="figures file (JSON)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     c0 = time.process_time()
@@ -99,7 +100,7 @@ def main() -> None:
            "decoders": time_decoders(model, args.n), "training": time_training(model),
            "cpu": platform.processor() or platform.machine(),
            "target": "median time per grasp <= 1 s (default recipe)"}
-    out = ROOT / "bench/results/graspllm.json"
+    out = Path(args.out)
     atomic_write_json(out, res)
     print(json.dumps(res["decoders"], indent=1), json.dumps(res["training"], indent=1), f"-> {out}")
 
