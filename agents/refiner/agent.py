@@ -54,8 +54,8 @@ class Refined(Agent):
         self.base = base
         self.refiner = refiner if isinstance(refiner, RefinerPolicy) else load_refiner(refiner)
         if gate_threshold is None:
-            gate_threshold = stored_threshold(gate) if isinstance(gate, (str, Path)) else None
-            gate_threshold = 0.5 if gate_threshold is None else gate_threshold
+            stored = stored_threshold(gate) if isinstance(gate, (str, Path)) else None
+            gate_threshold = 0.5 if stored is None else stored
         if not 0.0 <= float(gate_threshold) <= 1.0:
             raise ValueError(f"refined agent: gate_threshold must be in [0, 1], got {gate_threshold}")
         self.gate = gate if gate is None or isinstance(gate, HoldGate) else load_gate(gate)

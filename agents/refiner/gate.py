@@ -74,7 +74,9 @@ def record_features(records: list[dict]) -> tuple[torch.Tensor, torch.Tensor, to
     feats, held, objs = [], [], []
     clouds: dict[str, dict] = {}
     for r in records:
-        obs = clouds.setdefault(r["object"], observed(r["object"]))
+        if r["object"] not in clouds:  # once per object (setdefault would build it for every record)
+            clouds[r["object"]] = observed(r["object"])
+        obs = clouds[r["object"]]
         feats.append(refiner_features(obs, Grasp.from_vector(r["hand"], r["grasp"])))
         held.append(float(r["success"]))
         objs.append(r["object"])
