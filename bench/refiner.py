@@ -4,6 +4,8 @@ for both rollout modes (`--rollout workers`: each process runs its episodes with
 `lockstep`: one vector step per grasp).
 
     python bench/refiner.py [--hands panda allegro] [--objects 8] [--updates 6] [--out bench/results/refiner.json]
+    python bench/refiner.py --dataset datasets/multigraspset_v1 --base 'retrieval:{"checkpoint": "R"}' \
+        --leave-one-out --out bench/results/refiner_v1.json        # the v1 training setting (refiner_v2)
 
 The reference is the raw `env.step(grasp)` of the same hand on the same objects (metrics off, as in
 training), timed in this process on the base agent's proposals with the policy's initial exploration
@@ -11,8 +13,9 @@ noise. Trial times are heavy-tailed (a trial stops at its first failed check: 5 
 lock-step vector env waits for the slower of its trials, so the file also reports the lock-step
 bound 2 / E[max(t1, t2)] estimated from the same timings; processes that never wait for each other are
 bounded by 2 / E[t]. The loop is timed after a warm-up
-pass in which every env process has loaded every object and cached its proposals (a one-time
-cost of ~2 s per new object, reported separately). Wall times: run it on an otherwise idle machine.
+pass in which every env process has loaded every object and cached most of its proposals (a
+one-time cost per (object, instruction): the object's load, ~10 ms once its CoACD hulls are on
+disk, and the base's proposal, ~0.1-0.2 s for retrieval with an instruction; reported separately). Wall times: run it on an otherwise idle machine.
 """
 from __future__ import annotations
 
@@ -34,17 +37,18 @@ def step_times(hand: str, objects: list[str], args) -> np.ndarray:
     import gymnasium as gym
 
     import mg_env
-    from agents.refiner.train import make_base
-
     from agents.refiner.features import apply_residual
+    from agents.refiner.train import make_base, train_instructions
 
     env = gym.make(mg_env.env_id(hand), objects=objects, metrics=None)
-    base = make_base("retrieval", args)
+    base = make_base(args.bases[0], args)
+    asks = train_instructions(args, hand, objects) or {}
     rng = np.random.default_rng(0)
     times = []
     for rep in range(4):  # the proposals with the policy's initial exploration noise, as in training
         for o in objects:
-            obs, _ = env.reset(options={"object": o})
+            mine = asks.get(o) or [""]
+            obs, _ = env.reset(options={"object": o, "instruction": mine[rep % len(mine)]})
             g = apply_residual(base.act(obs), np.tanh(rng.normal(0.0, args.init_std, 7)))
             t = time.perf_counter()
             env.step(g)
@@ -77,7 +81,8 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
         ppo_update(policy, opt, batch, args)
         return len(results)
 
-    for u in range(max(2, 2 * len(objects) // args.num_steps + 1)):  # warm-up: every object seen by both
+    distinct = len(objects) * max(1, args.instructions_per_object)  # proposals per process
+    for u in range(max(2, 3 * distinct // args.num_steps + 1)):  # warm-up: most proposals seen by both
         one(u)
     warm = time.perf_counter() - t
     t = time.perf_counter()
@@ -95,9 +100,14 @@ def main(argv=None) -> int:
     ap.add_argument("--objects", type=int, default=8)
     ap.add_argument("--updates", type=int, default=6, help="timed updates of 2 x 32 grasps each")
     ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=["workers", "lockstep"])
+    ap.add_argument("--dataset", default=Args.dataset, help="the base's data (train.py --dataset)")
+    ap.add_argument("--base", default="retrieval", help="the base agent (a train.py --bases entry)")
+    ap.add_argument("--leave-one-out", action="store_true", help="train.py --leave-one-out")
+    ap.add_argument("--instructions-per-object", type=int, default=Args.instructions_per_object)
     ap.add_argument("--out", default="bench/results/refiner.json")
     a = ap.parse_args(argv)
-    args = Args(n_objects=a.objects)
+    args = Args(n_objects=a.objects, dataset=a.dataset, bases=[a.base], leave_one_out=a.leave_one_out,
+                instructions_per_object=a.instructions_per_object)
     objects = train_objects(args)
     res = {"command": "python bench/refiner.py " + " ".join(argv if argv is not None else sys.argv[1:]),
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),

@@ -100,6 +100,44 @@ def test_refine_env_rewards_success_and_penalises_distance():
         env.step(np.zeros(5))
 
 
+def test_refine_env_asks_the_given_instructions_and_caches_per_instruction():
+    obj, _ = good_grasps()["panda"]
+    seen = []
+    reference = make_agent("reference")
+
+    def proposer(obs):
+        seen.append(obs["instruction"])
+        return reference.act(obs)
+
+    asks = {obj: ["grasp it by the side", "hold the top"]}
+    env = RefineEnv(gym.make(mg_env.env_id("panda", obj), metrics=None), proposer, deterministic=True, instructions=asks)
+    env.reset(seed=0)
+    for _ in range(11):
+        env.reset()
+    assert sorted(seen) == sorted(asks[obj])  # both asked, each proposed once (the cache is per instruction)
+    env.reset(options={"object": obj, "instruction": "a new one"})  # options still override
+    assert seen[-1] == "a new one"
+    env = RefineEnv(gym.make(mg_env.env_id("panda", obj), metrics=None), proposer, instructions={})
+    env.reset(seed=1)
+    assert seen[-1] == ""  # an object without instructions gets the empty one
+
+
+def test_train_instructions_are_the_objects_own_train_requests():
+    from agents.refiner.train import parse_args, train_instructions
+    from agents.samples import load_samples
+
+    data = "datasets/multigraspset_v0h"
+    args = parse_args(["--dataset", data, "--instructions-per-object", "3"])
+    train = load_samples(data, "train", hands=["allegro"])
+    objects = sorted({s.object_id for s in train})[:2]
+    asks = train_instructions(args, "allegro", objects)
+    assert sorted(asks) == objects
+    for o, mine in asks.items():
+        own = {s.instruction for s in train if s.object_id == o}
+        assert 1 <= len(mine) <= 3 and len(set(mine)) == len(mine) and set(mine) <= own
+    assert train_instructions(parse_args(["--dataset", data, "--instructions-per-object", "0"]), "allegro", objects) is None
+
+
 def test_make_vec_mixes_hands_behind_a_common_wrapper():
     objs = [good_grasps()[h][0] for h in ("allegro", "panda")]
     venv = mg_env.make_vec([mg_env.env_id("allegro", objs[0]), mg_env.env_id("panda", objs[1])], num_envs=2,
@@ -213,3 +251,22 @@ def test_gate_learns_which_proposals_hold_and_the_refined_agent_keeps_those(tmp_
         Refined(base, policy, gate=gate, gate_threshold=1.5)
     with pytest.raises(FileNotFoundError, match="gate.pt"):
         load_gate(tmp_path)
+
+
+def test_landscape_reproduces_the_verdicts_and_refuses_test_runs(tmp_path):
+    import json
+
+    from agents.refiner.landscape import main, probe_hand
+
+    obj, grasp = good_grasps()["panda"]
+    far = grasp.to_vector().copy()
+    far[:3] += 0.3  # 30 cm away: nothing to hold
+    records = [{"hand": "panda", "object": obj, "instruction": "", "seed": 0, "grasp": list(v), "success": ok}
+               for v, ok in ((grasp.to_vector(), True), (far, False))]
+    res = probe_hand("panda", records, k=2, sigma=0.0, seed=0)  # sigma 0: the "random" residuals are zero
+    assert res["reproduced"] == 1.0 and res["holds_kept"] == 1.0 and res["rescued_any"] == 0.0
+    assert set(res["fixed"]) == {"close +0.5", "open 0.5", "push 3 mm", "back 3 mm"}
+    (tmp_path / "run.json").write_text(json.dumps({"split": "test"}))
+    (tmp_path / "records.jsonl").write_text("")
+    with pytest.raises(SystemExit, match="test-split"):
+        main(["--run", str(tmp_path)])

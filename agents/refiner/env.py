@@ -6,6 +6,9 @@
 
 On reset the wrapped env picks an object (its own seeded choice among its objects), the base
 agent proposes a grasp from the observation, and the observation becomes the proposal's features.
+With `instructions` (object -> instructions, e.g. the train split's requests for that object) each
+episode asks for one of them, as the evaluation does, so the proposals are the instruction-
+conditioned ones an agent makes at test time.
 `step(residual)` applies the bounded residual (features.apply_residual) and runs the same
 `env.step(grasp)` as everything else: physics judges the refined grasp. The reward is the env's
 success, optionally shaped (`RewardWeights`). Spaces are the same for every hand (padded), so
@@ -65,13 +68,18 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
     random stream), any callable obs -> Grasp, or a list of them (one picked per episode).
     `deterministic=True` says the proposers' grasp depends only on (object, instruction), as
     retrieval's and a cvae's at z_scale 0 do: proposals and their features are then computed once
-    per object and reused, so training pays for physics, not for proposing the same grasp again."""
+    per (object, instruction) and reused, so training pays for physics, not for proposing the same
+    grasp again. `instructions`: object -> the instructions an episode on it may ask (one drawn per
+    reset; an object without any gets the empty one); reset options still override."""
 
     def __init__(self, env: gym.Env, proposer: Proposer | list[Proposer], reward: RewardWeights = REWARD,
-                 bounds: ResidualBounds = RESIDUAL, deterministic: bool = False):
+                 bounds: ResidualBounds = RESIDUAL, deterministic: bool = False,
+                 instructions: dict[str, list[str]] | None = None):
         gym.utils.RecordConstructorArgs.__init__(self, proposer=proposer, reward=reward, bounds=bounds,
-                                                 deterministic=deterministic)  # env checkers re-create it
-        gym.Wrapper.__init__(self, env)
+                                                 deterministic=deterministic, instructions=instructions)
+        gym.Wrapper.__init__(self, env)  # (RecordConstructorArgs: env checkers re-create it)
+        self.instructions = instructions
+        self._rng = np.random.default_rng()
         self.proposers = list(proposer) if isinstance(proposer, (list, tuple)) else [proposer]
         self.weights, self.bounds, self.deterministic = reward, bounds, deterministic
         self._cache: dict = {}
@@ -88,6 +96,13 @@ class RefineEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._features = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        if self.instructions is not None and not options:
+            objects = self.env.unwrapped.objects
+            object_id = objects[int(self._rng.integers(len(objects)))]
+            asks = self.instructions.get(object_id) or [""]
+            options = {"object": object_id, "instruction": asks[int(self._rng.integers(len(asks)))]}
         obs, info = self.env.reset(seed=seed, options=options)
         rng = self.env.unwrapped.np_random
         self._fit_cloud = self._cloud(obs)

@@ -34,6 +34,7 @@ import torch
 from mg_env.cache import atomic_write_json
 
 from ..base import Agent, make_agent
+from ..samples import load_samples
 from .env import REWARD, RefineEnv, RewardWeights
 from .policy import RefinerPolicy
 
@@ -48,7 +49,12 @@ class Args:
     cvae_checkpoint: str = ""  # folder of a trained cvae, when "cvae" is a base
     hands: list[str] = field(default_factory=lambda: ["allegro", "shadow", "panda"])
     objects: list[str] = field(default_factory=list)  # train on these instead (tests: one primitive)
-    n_objects: int = 64  # train objects: loading a new object costs ~2 s per process once, so not all 264
+    n_objects: int = 264  # train objects (v1: all 264). Loading one costs ~10 ms per process once its
+    # CoACD hulls are on disk (the first computation, 2-30 s, happens once per machine)
+    instructions_per_object: int = 8  # each episode asks one of up to this many of the object's train
+    # requests (for the episode's hand), as the evaluation asks: ~2 K distinct proposals per hand, each
+    # proposed once (~40 ms). 0: the empty instruction (one proposal per object and hand, as refiner_v0h
+    # and refiner_v1 were trained: refiner_v1 memorised its 64 proposals per hand, docs/refiner.md)
     leave_one_out: bool = False  # retrieval never proposes an object's own grasps, so the refiner can
     # train on objects of retrieval's index (v1 holds every train object: none is left to exclude)
     seed: int = 0
@@ -140,8 +146,28 @@ class RefineWrapper:
         torch.set_num_threads(1)
         a = self.args
         weights = RewardWeights(contact=a.contact, fit=a.fit, penetration=a.penetration, proposal=a.proposal)
+        asks = train_instructions(a, env.unwrapped.spec_hand.name, env.unwrapped.objects)
         # the bases are deterministic given (object, instruction): retrieval, the cvae at its z_scale 0
-        return Collector(RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True))
+        return Collector(RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True,
+                                   instructions=asks))
+
+
+def train_instructions(args: Args, hand: str, objects: list[str]) -> dict[str, list[str]] | None:
+    """object -> up to `instructions_per_object` distinct train-split requests of `hand` on it (a seeded
+    choice), or None (the empty instruction) when instructions_per_object is 0."""
+    if args.instructions_per_object <= 0:
+        return None
+    mine = {}
+    for s in load_samples(args.dataset, "train", hands=[hand]):
+        if s.object_id in objects:
+            mine.setdefault(s.object_id, set()).add(s.instruction)
+    rng = np.random.default_rng(args.seed)
+    out = {}
+    for o in sorted(mine):
+        asks = sorted(mine[o])
+        keep = rng.choice(len(asks), size=min(args.instructions_per_object, len(asks)), replace=False)
+        out[o] = [asks[i] for i in sorted(keep)]
+    return out
 
 
 class Collector(gym.Wrapper):
