@@ -30,8 +30,9 @@ N_BOOTSTRAP = 1000  # resamples for the 95% intervals: +-0.01 on a 0.5 rate is w
 CONFIDENCE = 0.95
 
 
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval of a binomial rate k / n (exact-coverage-ish even at k = 0 or n)."""
+def wilson(k: float, n: float, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate k / n (exact-coverage-ish even at k = 0 or n); k and n
+    may be fractional (an effective sample size, `average_rate_interval`)."""
     if n == 0:
         return (math.nan, math.nan)
     p = k / n
@@ -57,6 +58,19 @@ def bootstrap_mean(groups: list[np.ndarray], seed: int = 0) -> tuple[float, floa
     return (float(np.quantile(stats, a)), float(np.quantile(stats, 1 - a)))
 
 
+def average_rate_interval(groups: list[np.ndarray]) -> tuple[float, float]:
+    """Wilson interval of the equal-weight mean of per-hand success rates, with the stratified mean's
+    effective sample size n_eff = 1 / sum_h (w^2 / n_h), w = 1 / hands (= the pooled n when the hands
+    have equal n). A bootstrap here would say 0.00-0.00 for a row without a single success."""
+    groups = [np.asarray(g, dtype=np.float64) for g in groups if len(g)]
+    if not groups:
+        return (math.nan, math.nan)
+    w = 1.0 / len(groups)
+    n_eff = 1.0 / sum(w * w / len(g) for g in groups)
+    p = float(np.mean([g.mean() for g in groups]))
+    return wilson(p * n_eff, n_eff)
+
+
 def _values(records: list[dict], field: str) -> np.ndarray:
     return np.asarray([float(r[field]) for r in records if r.get(field) is not None], dtype=np.float64)
 
@@ -78,7 +92,7 @@ def summarise(records: list[dict], agent: str, meta: dict | None = None) -> dict
             out["hands"].setdefault(h, {})[field] = {
                 "mean": float(v.mean()) if len(v) else None, "lo": lo, "hi": hi, "n": int(len(v))}
         means = [g.mean() for g in groups if len(g)]
-        lo, hi = bootstrap_mean(groups)
+        lo, hi = average_rate_interval(groups) if field == "success" else bootstrap_mean(groups)
         out["average"][field] = {"mean": float(np.mean(means)) if means else None, "lo": lo, "hi": hi,
                                  "n": int(sum(len(g) for g in groups))}
     if out["average"]["time_s"]["n"]:

@@ -7,7 +7,7 @@ import pytest
 
 from agents.base import make_agent
 from agents.evaluate import evaluate, intention, main, read_records
-from agents.report import bootstrap_mean, replace_between_markers, table_markdown, wilson
+from agents.report import average_rate_interval, bootstrap_mean, replace_between_markers, table_markdown, wilson
 from agents.samples import Sample, load_samples, subset
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
@@ -112,6 +112,9 @@ def test_intervals_and_tables(tmp_path):
     assert lo < 0.5 < hi
     lo, hi = bootstrap_mean([np.ones(5), np.zeros(5)])
     assert lo == hi == 0.5  # equal hand weights; no spread inside either hand
+    # the average success: Wilson with the pooled n for equal hands, never 0-0 for a row of failures
+    assert average_rate_interval([np.zeros(20)] * 3) == pytest.approx(wilson(0, 60))
+    assert average_rate_interval([np.ones(10), np.zeros(30)])[0] < 0.5 < average_rate_interval([np.ones(10), np.zeros(30)])[1]
     summary = {"agent": "x", "n": 1, "hands": {}, "average": {}}
     for blk in (summary["hands"].setdefault("allegro", {}), summary["average"]):
         for f in ("cd_cm", "pen_cm", "success", "q1", "on_part", "finger_jaccard", "time_s"):
