@@ -1,8 +1,8 @@
 """Train a grasp refiner by PPO against physics: one-step episodes through `mg_env.make_vec`.
 
-    python -m agents.refiner.train --bases retrieval cvae --dataset datasets/multigraspset_v0h \
-        --cvae-checkpoint agents/checkpoints/cvae_v0h --hands allegro shadow panda --num-envs 3 \
-        --minutes 60 --out agents/checkpoints/refiner_v0h
+    python -m agents.refiner.train --bases 'retrieval:{"checkpoint": "R"}' --dataset datasets/multigraspset_v1 \
+        --leave-one-out --instructions-per-object 4 --hands allegro shadow panda --num-envs 3 \
+        --minutes 60 --out agents/checkpoints/refiner_v2          # R: v1's retrieval agent, saved
 
 One file, arguments at the top (CleanRL style). Each env process holds a `RefineEnv` of one hand
 (env i: hands[i % len(hands)]) that picks one of the base agents per episode. An episode
@@ -10,8 +10,9 @@ is one grasp: the base agent proposes from the observation, the policy samples a
 judges the refined grasp. With one step there is nothing to bootstrap: the advantage is
 reward - V(features). Training objects: the library's TRAIN split, minus the objects the base
 agents were fitted on (their proposals there would be copies of training grasps, not the
-transfers they make at test time), `n_objects` of them spread over the categories. The val and
-test splits are never read.
+transfers they make at test time), `n_objects` of them spread over the categories; each episode
+asks one of the object's own train-split requests, so the proposals are the instruction-conditioned
+ones of test time. The val and test splits are never read.
 
 Writes OUT/policy.pt (the refiner), OUT/config.json (every hyper-parameter, data, time),
 OUT/train_log.csv (one row per update), OUT/curve.png and OUT/state.pt (optimiser, step, RNG:
