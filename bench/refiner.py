@@ -72,6 +72,8 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     opt = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
     torch.set_num_threads(1)
 
+    steps = []  # the loop's own env.step wall times (workers mode reports them)
+
     def one(update: int):
         nonlocal obs
         if rollout == "workers":
@@ -79,17 +81,19 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
         else:
             batch, obs, results = collect(envs, policy, obs, args)
         ppo_update(policy, opt, batch, args)
+        steps.extend(r["step_s"] for r in results if "step_s" in r)
         return len(results)
 
     distinct = len(objects) * max(1, args.instructions_per_object)  # proposals per process
     for u in range(max(2, 3 * distinct // args.num_steps + 1)):  # warm-up: most proposals seen by both
         one(u)
     warm = time.perf_counter() - t
+    steps.clear()
     t = time.perf_counter()
     n = sum(one(1000 + u) for u in range(updates))
     rate = n / (time.perf_counter() - t)
     envs.close()
-    return rate, warm
+    return rate, warm, np.asarray(steps)
 
 
 def main(argv=None) -> int:
@@ -123,12 +127,20 @@ def main(argv=None) -> int:
         bounds = {"lockstep": 2.0 / float(pairs.max(1).mean()), "workers": 2.0 / float(times.mean())}
         r = {"median_env_step_s": step, "mean_env_step_s": float(times.mean()), "ideal_steps_per_s": ideal}
         for mode in a.rollouts:
-            rate, warm = loop_rate(hand, objects, args, a.updates, mode)
+            rate, warm, own = loop_rate(hand, objects, args, a.updates, mode)
             r[mode] = {"loop_steps_per_s": rate, "ratio": rate / ideal, "bound_steps_per_s": bounds[mode],
                        "bound_ratio": bounds[mode] / ideal, "ratio_to_bound": rate / bounds[mode], "warmup_s": warm}
             print(f"{hand} {mode}: median env.step {1000 * step:.1f} ms (mean {1000 * times.mean():.1f}) -> ideal "
                   f"{ideal:.1f} steps/s with 2 envs, bound {bounds[mode]:.1f}; PPO loop {rate:.1f} steps/s = "
                   f"{100 * rate / ideal:.0f} % of ideal, {100 * rate / bounds[mode]:.0f} % of the bound (warm-up {warm:.0f} s)")
+            if len(own):  # the same ratio against the loop's own trials: the reference above is 32 trials in
+                # this process, another draw of proposals and noise, so another mix of fast failures and full holds
+                r[mode].update(loop_median_env_step_s=float(np.median(own)), loop_mean_env_step_s=float(own.mean()),
+                               ratio_to_own_median=rate / (2.0 / float(np.median(own))),
+                               ratio_to_own_mean=rate / (2.0 / float(own.mean())))
+                print(f"  against the loop's own {len(own)} trials: median {1000 * np.median(own):.1f} ms (mean "
+                      f"{1000 * own.mean():.1f}) -> {100 * r[mode]['ratio_to_own_median']:.0f} % of 2 / median, "
+                      f"{100 * r[mode]['ratio_to_own_mean']:.0f} % of 2 / mean")
         res["hands"][hand] = r
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1) + "\n")

@@ -208,7 +208,7 @@ class Collector(gym.Wrapper):
             for k, v in zip(BATCH_KEYS, (points, state, u, log_prob(dist, u), value, torch.tensor([reward], dtype=torch.float32))):
                 buf[k].append(v)
             results.append({"hand": info["hand"], "proposer": info["proposer"], "success": bool(info["success"]),
-                            "reward": float(reward)})
+                            "reward": float(reward), "step_s": float(self.env.unwrapped.last_wall_time)})
         return {"batch": {k: torch.cat(v) for k, v in buf.items()}, "results": results}
 
 
@@ -354,7 +354,7 @@ def main(argv=None) -> int:
     config = {"args": asdict(args), "objects": objects, "policy_parameters": sum(p.numel() for p in policy.parameters())}
     envs = make_envs(args, objects)
     obs, _ = envs.reset(seed=args.seed + 1000 * update)
-    fields = ["update", "env_steps", "minutes", "env_steps_per_s", "reward", "success",
+    fields = ["update", "env_steps", "minutes", "env_steps_per_s", "env_step_median_ms", "reward", "success",
               *[f"success_{h}" for h in args.hands], *[f"success_{b.partition(':')[0]}" for b in args.bases], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
     log = open(out / "train_log.csv", "a", newline="")
     writer = csv.DictWriter(log, fieldnames=fields)
@@ -374,6 +374,8 @@ def main(argv=None) -> int:
         update += 1
         row = {"update": update, "env_steps": step, "minutes": round((time.time() - t_start) / 60, 3),
                "env_steps_per_s": round(sps, 2), "reward": float(np.mean([r["reward"] for r in results])),
+               # the median env.step of this batch's own trials (workers mode): the target's reference
+               "env_step_median_ms": round(1000 * float(np.median([r["step_s"] for r in results])), 1) if "step_s" in results[0] else "",
                "success": float(np.mean([r["success"] for r in results])),
                "std": float(policy.log_std.detach().exp().mean()), **{k: round(v, 5) for k, v in stats.items()}}
         for key, group in [("hand", h) for h in args.hands] + [("base", b) for b in args.bases]:
