@@ -270,3 +270,13 @@ def test_landscape_reproduces_the_verdicts_and_refuses_test_runs(tmp_path):
     (tmp_path / "records.jsonl").write_text("")
     with pytest.raises(SystemExit, match="test-split"):
         main(["--run", str(tmp_path)])
+
+
+def test_an_older_train_log_gets_the_new_columns_before_resume_appends(tmp_path):
+    from agents.refiner.train import upgrade_log
+
+    log = tmp_path / "train_log.csv"
+    log.write_text("update,env_steps,reward\n1,96,0.5\n2,192,0.6\n")
+    upgrade_log(log, ["update", "env_steps", "env_step_median_ms", "reward"])
+    rows = list(csv.DictReader(open(log)))
+    assert [r["reward"] for r in rows] == ["0.5", "0.6"] and rows[0]["env_step_median_ms"] == ""

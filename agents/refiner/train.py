@@ -50,7 +50,8 @@ class Args:
     cvae_checkpoint: str = ""  # folder of a trained cvae, when "cvae" is a base
     hands: list[str] = field(default_factory=lambda: ["allegro", "shadow", "panda"])
     objects: list[str] = field(default_factory=list)  # train on these instead (tests: one primitive)
-    n_objects: int = 264  # train objects (v1: all 264). Loading one costs ~10 ms per process once its
+    n_objects: int = 264  # train objects (at most the 260 of the 13 categories; the 4 primitives are not
+    # drawn: choose_objects' round robin). Loading one costs ~10 ms per process once its
     # CoACD hulls are on disk (the first computation, 2-30 s, happens once per machine)
     instructions_per_object: int = 8  # each episode asks one of up to this many of the object's train
     # requests (for the episode's hand), as the evaluation asks: ~2 K distinct proposals per hand, each
@@ -306,6 +307,24 @@ def save(out: Path, policy, opt, step: int, update: int, elapsed: float, config:
     atomic_write_json(out / "config.json", {**config, "env_steps": step, "updates": update, "train_minutes": elapsed / 60})
 
 
+def upgrade_log(path: Path, fields: list[str]) -> None:
+    """A log written by an older train.py (other columns) is rewritten with `fields` before `--resume`
+    appends to it: its rows keep their values, new columns stay empty."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames == fields:
+            return
+        rows = list(reader)
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
 def plot_curve(out: Path) -> None:
     import matplotlib
 
@@ -356,6 +375,7 @@ def main(argv=None) -> int:
     obs, _ = envs.reset(seed=args.seed + 1000 * update)
     fields = ["update", "env_steps", "minutes", "env_steps_per_s", "env_step_median_ms", "reward", "success",
               *[f"success_{h}" for h in args.hands], *[f"success_{b.partition(':')[0]}" for b in args.bases], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
+    upgrade_log(out / "train_log.csv", fields)
     log = open(out / "train_log.csv", "a", newline="")
     writer = csv.DictWriter(log, fieldnames=fields)
     if log.tell() == 0:
