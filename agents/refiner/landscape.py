@@ -29,6 +29,7 @@ from mg_env.cache import atomic_write_json
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
+from ..evaluate import read_records
 from .features import ACTION_DIM, apply_residual
 
 FIXED = {  # name -> (closure, move along the approach axis), in residual units (features.RESIDUAL)
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
     spec = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
     if spec.get("split") == "test":
         raise SystemExit(f"{run}: a test-split run; the landscape is a diagnosis for train or val runs")
-    records = [json.loads(line) for line in open(run / "records.jsonl")]
+    records = read_records(run / "records.jsonl")
     out = {"command": "python -m agents.refiner.landscape " + " ".join(argv if argv is not None else sys.argv[1:]),
            "run": str(run), "k": a.k, "sigma": a.sigma, "hands": {}}
     for hand in a.hands:
