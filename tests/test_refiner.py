@@ -184,6 +184,39 @@ def test_tiny_training_fixes_a_spoiled_base_agent_and_checkpoints_reload(tmp_pat
     assert int(rows2[-1]["env_steps"]) == 1984 and len(rows2) == len(rows) + 2
 
 
+def test_per_hand_bounds_are_parsed_checked_stored_and_applied(tmp_path):
+    """A checkpoint trained with a wider Panda reach (panda.position=0.06) is applied with that reach;
+    the other hands and checkpoints without overrides keep features.RESIDUAL."""
+    import json
+
+    from agents.refiner.features import parse_bounds, residual_bounds
+
+    overrides = parse_bounds(["panda.position=0.06"])
+    bounds = residual_bounds(overrides)
+    assert bounds["panda"].position == 0.06 and bounds["panda"].rotation == RESIDUAL.rotation
+    assert bounds["allegro"] == RESIDUAL and bounds["shadow"] == RESIDUAL
+    for bad, what in [("panda.position", "HAND.FIELD=VALUE"), ("hand.position=0.1", "hand must be one of"),
+                      ("panda.reach=0.1", "field must be one of"), ("panda.position=3", r"in \[0, 1\]")]:
+        with pytest.raises(ValueError, match=what):
+            parse_bounds([bad])
+
+    policy = RefinerPolicy()
+    with torch.no_grad():  # mean u = +5 on the wrist's y move for every hand: residual tanh(5) ~ 1
+        policy.mean.bias.view(3, ACTION_DIM)[:, 1] = 5.0
+    torch.save(policy.state_dict(), tmp_path / "policy.pt")
+    (tmp_path / "config.json").write_text(json.dumps({"bounds_overrides": overrides}))
+    for hand, reach in [("panda", 0.06), ("allegro", RESIDUAL.position)]:
+        obj, g = good_grasps()[hand]
+        env = gym.make(mg_env.env_id(hand, obj), metrics=None)
+        obs, _ = env.reset(seed=0)
+        out = Refined(make_agent("reference"), str(tmp_path)).act(obs)
+        local = Rotation.from_rotvec(g.rotation).inv().apply(out.position - g.position)
+        assert abs(local[1] - reach) < 1e-3 * reach, (hand, local)
+        env.close()
+    (tmp_path / "config.json").unlink()  # an older checkpoint: the default reach
+    assert load_refiner(tmp_path).bounds["panda"] == RESIDUAL
+
+
 def test_missing_refiner_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="policy.pt"):
         load_refiner(tmp_path / "nothing")

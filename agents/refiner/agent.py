@@ -11,6 +11,7 @@ is refined only when the gate's P(it holds as it is) is below `gate_threshold`.
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import torch
 from mg_env.grasp import Grasp
 
 from ..base import Agent, make_agent, register_agent
-from .features import REFINER_HANDS, apply_residual, refiner_features
+from .features import REFINER_HANDS, apply_residual, refiner_features, residual_bounds
 from .gate import HoldGate, load_gate, stored_threshold
 from .policy import RefinerPolicy
 
@@ -33,6 +34,9 @@ def load_refiner(path: str | Path) -> RefinerPolicy:
                                 "(train one: python -m agents.refiner.train --out FOLDER)")
     policy = RefinerPolicy()
     policy.load_state_dict(torch.load(path / "policy.pt", weights_only=True))
+    config = json.loads((path / "config.json").read_text()) if (path / "config.json").exists() else {}
+    # the residual's scale per hand, as trained (checkpoints before per-hand bounds: features.RESIDUAL)
+    policy.bounds = residual_bounds(config.get("bounds_overrides"))
     return policy.eval()
 
 
@@ -84,7 +88,8 @@ class Refined(Agent):
         if self.gate is not None:
             refine = self.gate.p_hold(points, state).numpy() < self.gate_threshold
         self.n_refined += int(refine.sum())
-        out = [apply_residual(g, r) if k else g for g, r, k in zip(proposals, residual, refine)]
+        out = [apply_residual(g, r, self.refiner.bounds[g.hand]) if k else g
+               for g, r, k in zip(proposals, residual, refine)]
         self.t_refine += time.process_time() - t
         return out
 

@@ -18,7 +18,7 @@ joints within their limits, wrist within the env's workspace. Why not one residu
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -52,6 +52,40 @@ class ResidualBounds:
 
 
 RESIDUAL = ResidualBounds()
+
+
+def residual_bounds(overrides: dict[str, dict[str, float]] | None = None) -> dict[str, ResidualBounds]:
+    """One ResidualBounds per refiner hand: RESIDUAL, with `overrides` ({hand: {field: value}}) replacing
+    some fields of some hands (e.g. {"panda": {"position": 0.06}}). What a checkpoint stores (config.json)."""
+    fields = set(ResidualBounds.__dataclass_fields__)
+    out = {h: RESIDUAL for h in REFINER_HANDS}
+    for hand, values in (overrides or {}).items():
+        if hand not in out:
+            raise ValueError(f"residual bounds: hand must be one of {list(REFINER_HANDS)}, got {hand!r}")
+        for name, value in values.items():
+            if name not in fields:
+                raise ValueError(f"residual bounds of {hand}: field must be one of {sorted(fields)}, got {name!r}")
+            if not (np.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"residual bounds: {hand}.{name} must be in [0, 1] (m or rad), got {value}")
+        out[hand] = ResidualBounds(**{**asdict(out[hand]), **{k: float(v) for k, v in values.items()}})
+    return out
+
+
+def parse_bounds(items: list[str]) -> dict[str, dict[str, float]]:
+    """["panda.position=0.06", ...] (the command line's HAND.FIELD=VALUE) -> {"panda": {"position": 0.06}}."""
+    out: dict[str, dict[str, float]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        hand, dot, name = key.partition(".")
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+        if not sep or not dot or number is None:
+            raise ValueError(f"residual bound {item!r}: write HAND.FIELD=VALUE, e.g. panda.position=0.06")
+        out.setdefault(hand, {})[name] = number
+    residual_bounds(out)  # validated here, where the command line is still in view
+    return out
 
 
 def hand_index(hand: str) -> int:

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from .features import ACTION_DIM, REFINER_HANDS, STATE_DIM
+from .features import ACTION_DIM, REFINER_HANDS, STATE_DIM, residual_bounds
 
 POINT_WIDTH = 128  # PointNet feature: enough for the local surface under a hand (~256 points)
 WIDTH = 256  # MLP width: ~0.15 M parameters, trains at thousands of samples per second on one core
@@ -45,6 +45,7 @@ class RefinerPolicy(ProposalNet):
         nn.init.zeros_(self.mean.bias)
         self.log_std = nn.Parameter(torch.full((len(REFINER_HANDS), ACTION_DIM), math.log(init_std)))
         self.value = nn.Linear(WIDTH, 1)
+        self.bounds = residual_bounds()  # the residual's scale per hand (load_refiner: the checkpoint's)
 
     def forward(self, points: torch.Tensor, state: torch.Tensor):
         """(mean of u, log std of u, value) for a batch; hand = argmax of the state's one-hot."""

@@ -37,6 +37,7 @@ from mg_env.cache import atomic_write_json
 from ..base import Agent, make_agent
 from ..samples import load_samples
 from .env import REWARD, RefineEnv, RewardWeights
+from .features import parse_bounds, residual_bounds
 from .policy import RefinerPolicy
 
 
@@ -57,6 +58,8 @@ class Args:
     # requests (for the episode's hand), as the evaluation asks: ~2 K distinct proposals per hand, each
     # proposed once (~40 ms). 0: the empty instruction (one proposal per object and hand, as refiner_v0h
     # and refiner_v1 were trained: refiner_v1 memorised its 64 proposals per hand, docs/refiner.md)
+    bounds: list[str] = field(default_factory=list)  # HAND.FIELD=VALUE overrides of features.RESIDUAL, e.g.
+    # panda.position=0.06 (stored with the checkpoint; the refined agent applies the same scale)
     leave_one_out: bool = False  # retrieval never proposes an object's own grasps, so the refiner can
     # train on objects of retrieval's index (v1 holds every train object: none is left to exclude)
     seed: int = 0
@@ -107,8 +110,8 @@ def make_base(spec: str, args: Args) -> Agent:
     """A base agent from NAME or NAME:{json options}; retrieval reads --dataset, cvae --cvae-checkpoint."""
     name, _, opts = spec.partition(":")
     kwargs = json.loads(opts) if opts else {}
-    if name == "retrieval":
-        return make_agent("retrieval", dataset=args.dataset, **{"leave_out_query": args.leave_one_out, **kwargs})
+    if name == "retrieval":  # its index: --dataset unless the spec names one ('retrieval:{"dataset": "D"}')
+        return make_agent("retrieval", **{"dataset": args.dataset, "leave_out_query": args.leave_one_out, **kwargs})
     if name == "cvae":
         if not args.cvae_checkpoint:
             raise ValueError("base 'cvae' needs --cvae-checkpoint FOLDER (python -m agents.train_cvae)")
@@ -148,10 +151,12 @@ class RefineWrapper:
         torch.set_num_threads(1)
         a = self.args
         weights = RewardWeights(contact=a.contact, fit=a.fit, penetration=a.penetration, proposal=a.proposal)
-        asks = train_instructions(a, env.unwrapped.spec_hand.name, env.unwrapped.objects)
+        hand = env.unwrapped.spec_hand.name
+        asks = train_instructions(a, hand, env.unwrapped.objects)
+        bounds = residual_bounds(parse_bounds(a.bounds))[hand]
         # the bases are deterministic given (object, instruction): retrieval, the cvae at its z_scale 0
-        return Collector(RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, deterministic=True,
-                                   instructions=asks))
+        return Collector(RefineEnv(env, [make_base(b, a) for b in a.bases], reward=weights, bounds=bounds,
+                                   deterministic=True, instructions=asks))
 
 
 def train_instructions(args: Args, hand: str, objects: list[str]) -> dict[str, list[str]] | None:
@@ -370,7 +375,7 @@ def main(argv=None) -> int:
         torch.set_rng_state(st["torch_rng"])
     elif (out / "train_log.csv").exists():
         (out / "train_log.csv").unlink()
-    config = {"args": asdict(args), "objects": objects, "policy_parameters": sum(p.numel() for p in policy.parameters())}
+    config = {"args": asdict(args), "bounds_overrides": parse_bounds(args.bounds), "objects": objects, "policy_parameters": sum(p.numel() for p in policy.parameters())}
     envs = make_envs(args, objects)
     obs, _ = envs.reset(seed=args.seed + 1000 * update)
     fields = ["update", "env_steps", "minutes", "env_steps_per_s", "env_step_median_ms", "reward", "success",
