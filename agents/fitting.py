@@ -3,6 +3,8 @@ observation only (never the mesh, never the physics): back a hand off until it c
 and rank candidates by how well they sit on it. Used by retrieval (transfers) and cvae (samples)."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -52,18 +54,34 @@ def finger_gaps(spec, poses: dict[str, np.ndarray], tree: cKDTree) -> list[tuple
     """Per finger of `spec.fingers`, in order: (its surface point nearest the cloud, the index of the
     cloud point nearest it, their distance in m); None for a finger without surface points."""
     hp = hand_points(spec)
-    surface = hp.posed(poses)
+    rows, owner = _finger_rows(spec)
+    if len(rows) == 0:
+        return [None] * len(spec.fingers)
+    surface = hp.posed(poses)[rows]  # only the fingers' points are queried (the palm's are not needed)
     dist, idx = tree.query(surface)
-    names = np.asarray(hp.link_names)[hp.link_index]
     out = []
-    for links in spec.fingers.values():
-        mine = np.flatnonzero(np.isin(names, links))
+    for k in range(len(spec.fingers)):
+        mine = np.flatnonzero(owner == k)
         if len(mine) == 0:
             out.append(None)
             continue
         j = mine[np.argmin(dist[mine])]
         out.append((surface[j], int(idx[j]), float(dist[j])))
     return out
+
+
+@lru_cache(maxsize=None)
+def _finger_rows(spec) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of hand_points(spec) on a finger, and which finger (index into spec.fingers) owns each:
+    computed once per hand (matching link names per call cost ~5 ms, a third of a refiner episode's
+    overhead outside env.step)."""
+    hp = hand_points(spec)
+    names = np.asarray(hp.link_names)[hp.link_index]
+    owner = np.full(len(names), -1)
+    for k, links in enumerate(spec.fingers.values()):
+        owner[np.isin(names, links) & (owner < 0)] = k
+    rows = np.flatnonzero(owner >= 0)
+    return rows, owner[rows]
 
 
 def best_fit(grasps: list[Grasp], points: np.ndarray) -> Grasp:

@@ -1,6 +1,7 @@
 """Throughput of the refiner's PPO loop against the env it drives: env-steps/s of the training loop
 (agents/refiner/train.py: collection + PPO update, 2 env processes) vs 2 x (1 / median env.step) of one env,
-for both rollout modes (`--rollout workers`: each process runs its episodes with a policy copy;
+for the rollout modes (`--rollout workers`: each process runs its episodes with a policy copy;
+`overlap`: the same, with the learner's update running while the processes collect the next batch;
 `lockstep`: one vector step per grasp).
 
     python bench/refiner.py [--hands panda allegro] [--objects 8] [--updates 6] [--out bench/results/refiner.json]
@@ -62,7 +63,7 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     import torch
 
     from agents.refiner.policy import RefinerPolicy
-    from agents.refiner.train import collect, collect_in_workers, make_envs, ppo_update
+    from agents.refiner.train import Overlapped, collect, collect_in_workers, make_envs, ppo_update
 
     args.hands, args.num_envs, args.rollout = [hand], 2, rollout
     t = time.perf_counter()
@@ -73,10 +74,13 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     torch.set_num_threads(1)
 
     steps = []  # the loop's own env.step wall times (workers mode reports them)
+    overlapped = Overlapped(envs, args)
 
     def one(update: int):
         nonlocal obs
-        if rollout == "workers":
+        if rollout == "overlap":
+            batch, results = overlapped(policy, update)
+        elif rollout == "workers":
             batch, results = collect_in_workers(envs, policy, args, update)
         else:
             batch, obs, results = collect(envs, policy, obs, args)
@@ -92,6 +96,7 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     t = time.perf_counter()
     n = sum(one(1000 + u) for u in range(updates))
     rate = n / (time.perf_counter() - t)
+    overlapped.drain()
     envs.close()
     return rate, warm, np.asarray(steps)
 
@@ -103,7 +108,7 @@ def main(argv=None) -> int:
     ap.add_argument("--hands", nargs="+", default=["panda", "allegro"])
     ap.add_argument("--objects", type=int, default=8)
     ap.add_argument("--updates", type=int, default=6, help="timed updates of 2 x 32 grasps each")
-    ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=["workers", "lockstep"])
+    ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=["workers", "lockstep", "overlap"])
     ap.add_argument("--dataset", default=Args.dataset, help="the base's data (train.py --dataset)")
     ap.add_argument("--base", default="retrieval", help="the base agent (a train.py --bases entry)")
     ap.add_argument("--leave-one-out", action="store_true", help="train.py --leave-one-out")
@@ -125,6 +130,7 @@ def main(argv=None) -> int:
         # processes that never wait for each other are bounded by 2 / E[t] (the mean, not the median)
         pairs = np.random.default_rng(1).choice(times, size=(10000, 2))
         bounds = {"lockstep": 2.0 / float(pairs.max(1).mean()), "workers": 2.0 / float(times.mean())}
+        bounds["overlap"] = bounds["workers"]  # the same processes, with the learner's update overlapped
         r = {"median_env_step_s": step, "mean_env_step_s": float(times.mean()), "ideal_steps_per_s": ideal}
         for mode in a.rollouts:
             rate, warm, own = loop_rate(hand, objects, args, a.updates, mode)

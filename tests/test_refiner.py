@@ -217,6 +217,23 @@ def test_per_hand_bounds_are_parsed_checked_stored_and_applied(tmp_path):
     assert load_refiner(tmp_path).bounds["panda"] == RESIDUAL
 
 
+def test_overlapped_rollout_trains_on_every_batch_and_closes_cleanly(tmp_path):
+    """--rollout overlap: each update gets its own batch (one update behind), the log counts every grasp,
+    and a mode that does not exist is refused before any process starts."""
+    from agents.refiner import train
+
+    out = tmp_path / "rf"
+    args = ["--hands", "panda", "--objects", "cube_4cm", "--bases", 'reference:{"shift": 0.02, "axis": 1}',
+            "--num-envs", "2", "--num-steps", "8", "--total-steps", "48", "--rollout", "overlap", "--out", str(out)]
+    assert train.main(args) == 0
+    rows = list(csv.DictReader(open(out / "train_log.csv")))
+    assert [int(r["env_steps"]) for r in rows] == [16, 32, 48]
+    assert all(r["env_step_median_ms"] != "" for r in rows)  # the workers' own trial times came back
+    assert load_refiner(out).bounds["panda"] == RESIDUAL
+    with pytest.raises(ValueError, match="--rollout must be one of"):
+        train.main(args[:-4] + ["--rollout", "async", "--out", str(tmp_path / "no")])
+
+
 def test_missing_refiner_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="policy.pt"):
         load_refiner(tmp_path / "nothing")

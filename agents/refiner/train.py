@@ -68,7 +68,9 @@ class Args:
     num_envs: int = 3  # env processes; one per hand by default (2 cores: a third process fills the gaps)
     rollout: str = "workers"  # "workers": each env process runs its episodes with a copy of the policy
     # and the processes meet once per update (bench/refiner.py: the faster); "lockstep": one vector
-    # step per grasp, every process waits for the slowest trial of the step (heavy-tailed: 5-100 ms)
+    # step per grasp, every process waits for the slowest trial of the step (heavy-tailed: 5-100 ms);
+    # "overlap": workers, with the PPO update running while the processes collect the next batch
+    # (`Overlapped`: that batch is sampled one update behind)
     num_steps: int = 32  # grasps per env per update: 96 samples per update with 3 envs
     update_epochs: int = 4
     num_minibatches: int = 4
@@ -138,6 +140,7 @@ def train_objects(args: Args) -> list[str]:
     return sorted(pool[: args.n_objects])
 
 
+ROLLOUTS = ("workers", "lockstep", "overlap")  # Args.rollout
 BATCH_KEYS = ("points", "state", "u", "logp", "value", "reward")  # one PPO sample: what both collectors store
 
 
@@ -271,11 +274,47 @@ def to_tensors(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
 def collect_in_workers(envs, policy, args: Args, update: int):
     """num_steps episodes in each env process (`Collector.collect`), with the current weights; returns
     (batch, per-grasp results). Each process's noise is seeded by (seed, update, process)."""
+    return gather(envs.call("collect", *collect_call(policy, args, update)), args)
+
+
+def collect_call(policy, args: Args, update: int) -> tuple:
+    """The arguments of `Collector.collect` for `update`: episodes per process, weights, noise seed."""
     weights = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-    parts = envs.call("collect", args.num_steps, weights, args.seed * 1_000_003 + update * 1009)
+    return args.num_steps, weights, args.seed * 1_000_003 + update * 1009
+
+
+def gather(parts: list[dict], args: Args):
     batch = {k: torch.cat([p["batch"][k] for p in parts]) for k in parts[0]["batch"]}
     results = [{**r, "base": args.bases[r.pop("proposer")]} for p in parts for r in p["results"]]
     return batch, results
+
+
+class Overlapped:
+    """`--rollout overlap`: the workers mode with the learner's PPO update running while the processes
+    collect the next batch (gymnasium's call_async / call_wait), instead of the processes waiting for it.
+    The next batch is therefore sampled with the weights from before the update on this one, one update
+    behind. PPO's ratio is taken against the log-probs stored at sampling time (the weights that sampled),
+    so the clipped objective is still the right surrogate for that batch: the batch is one update older."""
+
+    def __init__(self, envs, args: Args):
+        self.envs, self.args, self.pending = envs, args, False
+
+    def __call__(self, policy, update: int):
+        if not self.pending:
+            self._start(policy, update)
+        parts = self.envs.call_wait()
+        self._start(policy, update + 1)  # the processes go on while the caller updates on `parts`
+        return gather(parts, self.args)
+
+    def _start(self, policy, update: int) -> None:
+        self.envs.call_async("collect", *collect_call(policy, self.args, update))
+        self.pending = True
+
+    def drain(self) -> None:
+        """Wait for the batch in flight (discarded), so the processes can be closed."""
+        if self.pending:
+            self.envs.call_wait()
+            self.pending = False
 
 
 def collect(envs, policy, obs, args: Args):
@@ -359,6 +398,8 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     args = parse_args(argv)
+    if args.rollout not in ROLLOUTS:
+        raise ValueError(f"--rollout must be one of {list(ROLLOUTS)}, got {args.rollout!r}")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -378,6 +419,7 @@ def main(argv=None) -> int:
     config = {"args": asdict(args), "bounds_overrides": parse_bounds(args.bounds), "objects": objects, "policy_parameters": sum(p.numel() for p in policy.parameters())}
     envs = make_envs(args, objects)
     obs, _ = envs.reset(seed=args.seed + 1000 * update)
+    overlapped = Overlapped(envs, args)
     fields = ["update", "env_steps", "minutes", "env_steps_per_s", "env_step_median_ms", "reward", "success",
               *[f"success_{h}" for h in args.hands], *[f"success_{b.partition(':')[0]}" for b in args.bases], "approx_kl", "clipfrac", "v_loss", "pg_loss", "std"]
     upgrade_log(out / "train_log.csv", fields)
@@ -389,7 +431,9 @@ def main(argv=None) -> int:
     t_start = time.time() - elapsed
     while time.time() - t_start < args.minutes * 60 and step < args.total_steps:
         t0 = time.time()
-        if args.rollout == "workers":
+        if args.rollout == "overlap":
+            batch, results = overlapped(policy, update)
+        elif args.rollout == "workers":
             batch, results = collect_in_workers(envs, policy, args, update)
         else:
             batch, obs, results = collect(envs, policy, obs, args)
@@ -414,6 +458,7 @@ def main(argv=None) -> int:
             save(out, policy, opt, step, update, time.time() - t_start, config)
             plot_curve(out)
     bar.close()
+    overlapped.drain()
     envs.close()
     save(out, policy, opt, step, update, time.time() - t_start, config)
     plot_curve(out)
