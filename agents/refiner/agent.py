@@ -1,6 +1,6 @@
 """`Refined(base, refiner)`: any agent's grasp, corrected by a trained refiner (agents/refiner/train.py).
 
-    agent = Refined(make_agent("retrieval", dataset=D), load_refiner("agents/checkpoints/refiner_v0h"))
+    agent = Refined(make_agent("retrieval", dataset=D), load_refiner("agents/checkpoints/refiner_v3"))
     grasp = agent.act(obs)
 
 From the evaluation command: `--agent refined --agent-arg base=retrieval --agent-arg
