@@ -63,7 +63,7 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     import torch
 
     from agents.refiner.policy import RefinerPolicy
-    from agents.refiner.train import Overlapped, collect, collect_in_workers, make_envs, ppo_update
+    from agents.refiner.train import Overlapped, collect_batch, make_envs, ppo_update
 
     args.hands, args.num_envs, args.rollout = [hand], 2, rollout
     t = time.perf_counter()
@@ -78,12 +78,7 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
 
     def one(update: int):
         nonlocal obs
-        if rollout == "overlap":
-            batch, results = overlapped(policy, update)
-        elif rollout == "workers":
-            batch, results = collect_in_workers(envs, policy, args, update)
-        else:
-            batch, obs, results = collect(envs, policy, obs, args)
+        batch, obs, results = collect_batch(envs, policy, obs, args, update, overlapped)
         ppo_update(policy, opt, batch, args)
         steps.extend(r["step_s"] for r in results if "step_s" in r)
         return len(results)

@@ -317,6 +317,18 @@ class Overlapped:
             self.pending = False
 
 
+def collect_batch(envs, policy, obs, args: Args, update: int, overlapped: Overlapped):
+    """One update's batch in `args.rollout` mode: (batch, next obs, per-grasp results). The workers modes
+    leave `obs` as it is (each process keeps its own)."""
+    if args.rollout == "lockstep":
+        return collect(envs, policy, obs, args)
+    if args.rollout == "overlap":
+        batch, results = overlapped(policy, update)
+    else:
+        batch, results = collect_in_workers(envs, policy, args, update)
+    return batch, obs, results
+
+
 def collect(envs, policy, obs, args: Args):
     """num_steps vector steps with the stochastic policy; returns (batch, next obs, per-grasp results)."""
     buf = {k: [] for k in BATCH_KEYS}
@@ -431,12 +443,7 @@ def main(argv=None) -> int:
     t_start = time.time() - elapsed
     while time.time() - t_start < args.minutes * 60 and step < args.total_steps:
         t0 = time.time()
-        if args.rollout == "overlap":
-            batch, results = overlapped(policy, update)
-        elif args.rollout == "workers":
-            batch, results = collect_in_workers(envs, policy, args, update)
-        else:
-            batch, obs, results = collect(envs, policy, obs, args)
+        batch, obs, results = collect_batch(envs, policy, obs, args, update, overlapped)
         sps = len(results) / (time.time() - t0)
         stats = ppo_update(policy, opt, batch, args)
         step += len(results)
