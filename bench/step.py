@@ -6,7 +6,9 @@ Targets on a 2-core CPU: step median <= 100 ms (Allegro, Panda), <= 150 ms (Shad
 reset to an already-seen object <= 50 ms. Steps are timed with metrics off (physics only) and with
 the default metrics="placed" (penetration, contacts, Q1 of the grasp as placed), for the default
 protocol "hold" and for the legacy "lift" (the cost of the honest test), and the default trial in
-the second engine, MuJoCo (`engine="mujoco"`, mg_env/engines/mujoco.py). Each figure is given as
+the second engine, MuJoCo (`engine="mujoco"`, mg_env/engines/mujoco.py). Grasps that fail before
+the loads (the reference spoiled: far away, open, wrist inside) are timed too: their trial stops
+after closing. Each figure is given as
 wall time and as the CPU time of this process (`time.process_time`), which other processes on a
 busy machine do not inflate.
 """
@@ -22,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 
 import mg_env
-from mg_env.reference_grasps import good_grasps
+from mg_env.protocols import failure_kind
+from mg_env.reference_grasps import SPOILERS, good_grasps
 
 
 def stats(xs: list[float], cpu: list[float] | None = None) -> dict:
@@ -75,11 +78,16 @@ def main() -> None:
                 if key == "step":
                     successes, info = successes + int(reward), inf
                 successes_mj += int(reward) if key == "step_mujoco" else 0
+        failing = {}
+        for name, spoil in SPOILERS.items():  # metrics off, as "step"
+            runs = [timed(lambda: env.step(spoil(grasp))) for _ in range(max(3, args.trials // 5))]
+            failing[name] = {**stats([w for _, w, _ in runs], [c for _, _, c in runs]),
+                             "failure": failure_kind(runs[0][0][4]["failure"]), "sim_steps": runs[0][0][4]["sim_steps"]}
         results["hands"][hand] = {
             "object": obj, "make_s": make_s, "first_reset_ms": first_reset * 1000,
             "reset_seen_object": stats(resets), **{k: stats(*v) for k, v in times.items()},
             "sim_steps_per_trial": info["sim_steps"], "success_rate": successes / args.trials,
-            "mujoco_success_rate": successes_mj / args.trials,
+            "mujoco_success_rate": successes_mj / args.trials, "failing": failing,
         }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
@@ -91,6 +99,9 @@ def main() -> None:
                         for k in ("step", "step_with_metrics", "step_lift", "step_mujoco"))
         print(f"{hand:8s} {cols} {r['reset_seen_object']['median_ms']:7.2f}ms {r['sim_steps_per_trial']:9d} "
               f"{r['success_rate']:8.2f} {r['mujoco_success_rate']:7.2f}")
+    for hand, r in results["hands"].items():
+        print(f"{hand:8s} failing: " + "; ".join(f"{k}: {v['median_ms']:.1f} / {v['cpu_median_ms']:.1f}ms, "
+                                                  f"{v['sim_steps']} sim steps ({v['failure']})" for k, v in r["failing"].items()))
     print(f"wrote {args.out}")
 
 

@@ -3,7 +3,8 @@
 Every protocol starts the same way (`place_and_close`): the hand is placed at the grasp to measure
 initial penetration, then teleported to a pre-grasp backed off along its approach axis with the
 fingers open; the wrist moves to the grasp, the fingers close on ramped targets and squeeze a
-little further, with the object floating. Then a protocol loads the object and judges:
+little further, with the object floating. A grasp that has failed by then (initial penetration, no
+hand link touching after closing) is judged without loads; the others are loaded by a protocol:
 
 - "hold" (default): the object's weight pulls it along the six axes of the HAND (wrist) frame in
   turn, out of the palm first, each from the same closed state. Success: in every direction the
@@ -212,6 +213,15 @@ def lift(t: Trial) -> tuple[list, dict]:
 RUNNERS = {"hold": hold, "six_directions": six_directions, "lift": lift}
 
 
+def untested(protocol: str) -> dict:
+    """A protocol's load fields when no load was simulated (the grasp failed before the loads): no
+    motion measured, no direction tested."""
+    if protocol == "lift":
+        return {"lift_height": 0.0, "drift": 0.0, "rotation": 0.0}
+    return {"direction_drifts": [], "direction_rotations": [], "drift": 0.0, "rotation": 0.0,
+            "lift_height": 0.0, "directions_tested": 0}
+
+
 def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: list | None = None) -> dict:
     """One physical trial of a validated `grasp` on the scene's object; returns the env's `info`."""
     if protocol not in RUNNERS:
@@ -222,12 +232,16 @@ def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: lis
     placed = place_and_close(t)
     closed = Grasp.from_matrix(spec, np.linalg.inv(scene.object_pose()) @ scene.link_pose(t.hand_link),
                                spec.grasp_joints(scene.tree_q()))
-    checks, info = RUNNERS[protocol](t)
     pen = placed["max_penetration"]
     first = [(pen <= ph.max_initial_penetration,
               f"initial penetration {pen * 1000:.1f} mm > {ph.max_initial_penetration * 1000:.1f} mm")]
     if protocol != "lift":  # the legacy lift, as it always was, asks for contact at the end only
         first.append((bool(placed["closed_contact_links"]), "no hand link touches the object after closing"))
+    # The verdict is the first failed check, and these come first: once one fails, the loads cannot
+    # change it, so they are not simulated (a penetrating grasp that holds would run all six: ~2/3 of
+    # a full trial's time, and most failed proposals penetrate; bench/step.py)
+    loads_tested = all(ok for ok, _ in first)
+    checks, info = RUNNERS[protocol](t) if loads_tested else ([], untested(protocol))
     checks = first + checks
     failure = next((why for ok, why in checks if not ok), "")
     end = t.touching()
@@ -235,6 +249,7 @@ def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: lis
     info.update(placed)
     info.update(
         protocol=protocol,
+        loads_tested=loads_tested,  # False: the grasp failed at placement or closing; no load was simulated
         success=not failure,
         failure=failure,  # "" on success, else the first failed check, in words
         n_contacts=len(end),

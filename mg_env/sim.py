@@ -8,6 +8,7 @@ XYZ Euler angles), then the hand's own links. All of it goes through PhysX on th
 from __future__ import annotations
 
 import warnings
+from functools import lru_cache
 
 import numpy as np
 import sapien
@@ -31,7 +32,19 @@ def _pose(T: np.ndarray) -> sapien.Pose:
 
 
 def _axis_frame(axis: np.ndarray) -> np.ndarray:
-    """4x4 rotation taking the joint x-axis (SAPIEN convention) onto `axis`."""
+    """4x4 rotation taking the joint x-axis (SAPIEN convention) onto `axis` (read-only: computed once
+    per axis, since every trial rebuilds the hand and scipy's align_vectors costs ~0.3 ms a call)."""
+    return _axis_frame_of(tuple(float(x) for x in np.asarray(axis).reshape(3)))
+
+
+@lru_cache(maxsize=None)
+def _axis_frame_of(axis: tuple[float, float, float]) -> np.ndarray:
+    T = _axis_frame_uncached(axis)
+    T.flags.writeable = False
+    return T
+
+
+def _axis_frame_uncached(axis) -> np.ndarray:
     T = np.eye(4)
     a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
     if np.allclose(a, [1, 0, 0]):
@@ -45,10 +58,20 @@ def _axis_frame(axis: np.ndarray) -> np.ndarray:
 
 def wrist_qpos(T_world: np.ndarray) -> np.ndarray:
     """The six virtual wrist joint values that put the hand root at world pose `T_world`."""
+    R = np.ascontiguousarray(T_world[:3, :3], dtype=np.float64)
+    return np.concatenate([T_world[:3, 3], _euler_xyz(R.tobytes())])
+
+
+@lru_cache(maxsize=64)
+def _euler_xyz(R_bytes: bytes) -> np.ndarray:
+    """Intrinsic XYZ Euler angles of a rotation matrix (its bytes: a trial drives the wrist through
+    hundreds of control periods at a handful of orientations, so each is converted once)."""
+    R = np.frombuffer(R_bytes, dtype=np.float64).reshape(3, 3)
     with warnings.catch_warnings():  # at gimbal lock scipy picks an equivalent triple: still exact
         warnings.simplefilter("ignore", UserWarning)
-        euler = Rotation.from_matrix(T_world[:3, :3]).as_euler("XYZ")
-    return np.concatenate([T_world[:3, 3], euler])
+        euler = Rotation.from_matrix(R).as_euler("XYZ")
+    euler.flags.writeable = False
+    return euler
 
 
 class GraspScene:

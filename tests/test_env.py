@@ -41,7 +41,7 @@ def test_good_grasp_holds(hand):
     assert terminated and not truncated
     assert reward == 1.0, info
     assert info["protocol"] == "hold" and info["failure"] == ""
-    assert info["directions_tested"] == 6 and info["drift"] < 0.02
+    assert info["directions_tested"] == 6 and info["drift"] < 0.02 and info["loads_tested"]
     assert info["max_penetration"] <= env.unwrapped.physics.max_initial_penetration
     assert info["n_contacts"] >= 2 and len(info["fingers_in_contact"]) >= 2
     # the vector form is the same action
@@ -70,6 +70,7 @@ def test_bad_grasps_fail(hand, spoil):
     if spoil is far_away:
         assert info["n_contacts"] == 0
         assert info["failure"] == "no hand link touches the object after closing"
+        assert not info["loads_tested"] and info["directions_tested"] == 0  # the verdict was known
     if spoil is wrist_inside:  # starts deep inside the object: penetration says so
         assert info["max_penetration"] > 0.01 and info["failure"].startswith("initial penetration")
 
@@ -109,6 +110,11 @@ def test_starting_inside_the_hulls_fails(hand):
     _, reward, _, _, info = env.step(deeper)
     assert info["max_penetration"] > env.unwrapped.physics.max_initial_penetration
     assert reward == 0.0 and info["failure"].startswith("initial penetration")
+    # the verdict is known after closing: no load is simulated, the closed hand is still reported
+    full = env.step(g)[4]
+    assert not info["loads_tested"] and info["directions_tested"] == 0 and info["direction_drifts"] == []
+    assert full["loads_tested"] and info["sim_steps"] < full["sim_steps"]
+    assert len(info["closed_grasp"]) == len(full["closed_grasp"]) and info["closed_contact_links"]
 
 
 def test_heavy_object_is_not_held():
