@@ -11,6 +11,7 @@ Conventions
 """
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -112,10 +113,27 @@ class KinematicTree:
 def joint_transform(j: Joint, q: float) -> np.ndarray:
     T = np.eye(4)
     if j.type == "revolute":
-        T[:3, :3] = Rotation.from_rotvec(np.asarray(j.axis) * q).as_matrix()
+        T[:3, :3] = axis_angle_matrix(j.axis, q)
     elif j.type == "prismatic":
         T[:3, 3] = np.asarray(j.axis) * q
     return T
+
+
+def axis_angle_matrix(axis, angle: float) -> np.ndarray:
+    """Rotation by `angle` about `axis` (normalised here; Rodrigues' formula in scalars): what
+    Rotation.from_rotvec(axis * angle).as_matrix() gives (to ~1e-15) at a tenth of scipy's ~40 us a
+    call, which forward kinematics pays once per joint, thousands of times in the agents' checks."""
+    x, y, z = (float(v) for v in axis)
+    n = math.sqrt(x * x + y * y + z * z)
+    theta = float(angle) * n
+    if abs(theta) < 1e-12:
+        return np.eye(3)
+    x, y, z = x / n, y / n, z / n
+    c, s = math.cos(theta), math.sin(theta)
+    C = 1.0 - c
+    return np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+                     [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+                     [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
 
 
 def make_pose(xyz=(0, 0, 0), rot: np.ndarray | None = None) -> np.ndarray:

@@ -8,7 +8,7 @@ seed. Pose them with forward kinematics (`KinematicTree.link_poses` or the torch
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 import trimesh
@@ -51,10 +51,18 @@ class HandPoints:
     def posed(self, link_poses: dict[str, np.ndarray]) -> np.ndarray:
         """World (or object-frame) points given 4x4 link poses."""
         out = np.empty_like(self.points)
-        for k, name in enumerate(self.link_names):
-            sel = self.link_index == k
+        for name, rows, pts in self._by_link:
             T = link_poses[name]
-            out[sel] = self.points[sel] @ T[:3, :3].T + T[:3, 3]
+            out[rows] = pts @ T[:3, :3].T + T[:3, 3]
+        return out
+
+    @cached_property
+    def _by_link(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(link, its rows, its points) once: `posed` runs per candidate grasp in the agents' checks."""
+        out = []
+        for k, name in enumerate(self.link_names):
+            rows = np.flatnonzero(self.link_index == k)
+            out.append((name, rows, self.points[rows]))
         return out
 
 

@@ -190,13 +190,22 @@ def hand_signed_distance(spec: HandSpec, poses: dict[str, np.ndarray], pts: np.n
     (min over geoms; negative inside). With `inside_only`, each geom is evaluated only for points
     within its bounding sphere (the others get +inf): right for every negative value, much faster."""
     sd = np.full(len(pts), np.inf)
-    for g in hand_geoms(spec):
-        T = poses[g.link] @ g.pose
-        d = pts - T[:3, 3]
-        if inside_only:
+    geoms = hand_geoms(spec)
+    frames = [poses[g.link] @ g.pose for g in geoms]
+    if inside_only:
+        # only points in the box around all bounding spheres can be inside a geom (usually a few
+        # percent of an object's cloud): the same values, without testing every point on every geom
+        lo = np.min([T[:3, 3] - g.radius for g, T in zip(geoms, frames)], axis=0)
+        hi = np.max([T[:3, 3] + g.radius for g, T in zip(geoms, frames)], axis=0)
+        near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+        sub, sub_sd = pts[near], sd[near]
+        for g, T in zip(geoms, frames):
+            d = sub - T[:3, 3]
             m = np.flatnonzero(np.einsum("ij,ij->i", d, d) < g.radius ** 2)
             if len(m):
-                sd[m] = np.minimum(sd[m], geom_signed_distance(g, d[m] @ T[:3, :3]))
-        else:
-            sd = np.minimum(sd, geom_signed_distance(g, d @ T[:3, :3]))
+                sub_sd[m] = np.minimum(sub_sd[m], geom_signed_distance(g, d[m] @ T[:3, :3]))
+        sd[near] = sub_sd
+        return sd
+    for g, T in zip(geoms, frames):
+        sd = np.minimum(sd, geom_signed_distance(g, (pts - T[:3, 3]) @ T[:3, :3]))
     return sd
