@@ -40,7 +40,9 @@ class RewardWeights:
 
     success: float = 1.0  # the env's reward: the grasp holds against the loads
     contact: float = 0.1  # dense hint while holds are rare (~10 % of retrieval's proposals): fingers that
-    # touch after closing are a step towards a hold; 0.1 keeps a full-contact failure well below a success
+    # touch after closing are a step towards a hold; 0.1 keeps a full-contact failure well below a success.
+    # (info["fingers_in_contact"]: at the trial's end, after the loads; for a grasp failed before them,
+    # after closing: since 55e3279 such grasps are not loaded, refiner_v0h-v3 were trained before it)
     # Dense geometric hint: retrieval's proposals mostly fail with fingers short of the surface ("no hand
     # link touches": 10 of 30 Allegro, 18 of 30 Panda proposals on train objects) or too deep; the
     # fit cost says by how much. 0.05: a 2 cm mean gap costs 0.1, like a full-contact bonus. Without it
