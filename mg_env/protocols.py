@@ -238,8 +238,8 @@ def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: lis
     if protocol != "lift":  # the legacy lift, as it always was, asks for contact at the end only
         first.append((bool(placed["closed_contact_links"]), "no hand link touches the object after closing"))
     # The verdict is the first failed check, and these come first: once one fails, the loads cannot
-    # change it, so they are not simulated (a penetrating grasp that holds would run all six: ~2/3 of
-    # a full trial's time, and most failed proposals penetrate; bench/step.py)
+    # change it, so they are not simulated (a penetrating grasp that held ran all six loads, the larger
+    # part of a trial; most of retrieval's failed proposals penetrate or touch nothing: docs/physics.md)
     loads_tested = all(ok for ok, _ in first)
     checks, info = RUNNERS[protocol](t) if loads_tested else ([], untested(protocol))
     checks = first + checks
