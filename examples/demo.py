@@ -40,7 +40,7 @@ def main() -> None:
         env = envs.setdefault((hand, obj), gym.make(mg_env.env_id(hand, obj)))
         obs, _ = env.reset(seed=0)
         _, reward, _, _, info = env.step(grasp)
-        rows.append((hand, obj, label, "yes" if reward else "no", f"{info.get('drift', 0.0) * 100:6.1f}",
+        rows.append((hand, obj, label, "yes" if reward else "no", f"{info['drift'] * 100:6.1f}" if info["loads_tested"] else "-",
                      f"{info['max_penetration'] * 100:5.2f}", str(info["n_contacts"]),
                      ",".join(info["fingers_in_contact"]) or "-", info["failure"] or "-"))
     header = ("hand", "object", "grasp", "success", "drift (cm)", "pen (cm)", "contacts", "fingers", "why not")
