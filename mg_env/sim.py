@@ -39,20 +39,13 @@ def _axis_frame(axis: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=None)
 def _axis_frame_of(axis: tuple[float, float, float]) -> np.ndarray:
-    T = _axis_frame_uncached(axis)
-    T.flags.writeable = False
-    return T
-
-
-def _axis_frame_uncached(axis) -> np.ndarray:
     T = np.eye(4)
     a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
-    if np.allclose(a, [1, 0, 0]):
-        return T
     if np.allclose(a, [-1, 0, 0]):
         T[:3, :3] = Rotation.from_euler("z", 180, degrees=True).as_matrix()
-        return T
-    T[:3, :3] = Rotation.align_vectors([a], [[1, 0, 0]])[0].as_matrix()
+    elif not np.allclose(a, [1, 0, 0]):
+        T[:3, :3] = Rotation.align_vectors([a], [[1, 0, 0]])[0].as_matrix()
+    T.flags.writeable = False
     return T
 
 
