@@ -24,6 +24,14 @@ from mg_env.grasp import Grasp
 from mg_env.hands import HANDS, get_hand
 
 AGENTS: dict[str, type["Agent"]] = {}
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+# The one current checkpoint of each learned agent, loaded when no checkpoint is given. Its data, recipe
+# and scores (and where it hurts): agents/checkpoints/README.md.
+DEFAULT_CHECKPOINTS: dict[str, str] = {
+    "graspllm": "graspllm_cpu_mix_v1",  # Multi-GraspLLM, CPU recipe on v1 (does not beat retrieval)
+    "cvae": "cvae_v0h",                 # the CVAE baseline trained on v0h
+    "refined": "refiner_v3",            # the PPO refiner for a v0h-retrieval base (+11.9 points there)
+}
 # Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
 BUILTIN_MODULES: dict[str, str] = {
     "random": ".random_agent",
@@ -117,9 +125,23 @@ def agent_class(name: str) -> type[Agent]:
     return AGENTS[name]
 
 
+def default_checkpoint(name: str) -> Path:
+    """The folder of agent `name`'s current checkpoint (`DEFAULT_CHECKPOINTS`)."""
+    if name not in DEFAULT_CHECKPOINTS:
+        raise ValueError(f"agent {name!r} has no default checkpoint; agents with one: {sorted(DEFAULT_CHECKPOINTS)}")
+    path = CHECKPOINT_DIR / DEFAULT_CHECKPOINTS[name]
+    if not path.is_dir():
+        raise FileNotFoundError(f"agent {name!r}: its default checkpoint {DEFAULT_CHECKPOINTS[name]!r} is not in "
+                                f"{CHECKPOINT_DIR} (a checkout of the repository ships it)")
+    return path
+
+
 def make_agent(name: str, checkpoint: str | Path | None = None, **kwargs) -> Agent:
-    """Build agent `name` with its keyword options, or load it from `checkpoint` (a folder)."""
+    """Build agent `name` with its keyword options, or load it from `checkpoint` (a folder). An agent
+    that only exists trained (the cvae) loads its default checkpoint when none is given."""
     cls = agent_class(name)
+    if checkpoint is None and getattr(cls, "checkpoint_only", False):
+        checkpoint = default_checkpoint(name)
     if checkpoint is not None:
         path = Path(checkpoint)
         if not path.exists():

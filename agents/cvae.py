@@ -143,6 +143,8 @@ class CVAEAgent(Agent):
     (agents.fitting, a cheap stand-in for GraspTTA's test-time adaptation); backoff (false): back
     each decoded hand off along its approach axis until it clears the cloud."""
 
+    checkpoint_only = True  # make_agent("cvae") loads the default checkpoint (agents.base.DEFAULT_CHECKPOINTS)
+
     def __init__(self, model: GraspCVAE | None = None, config: dict | None = None, z_scale: float | None = None,
                  samples: int = 1, backoff: bool = False, seed: int = 0):
         if model is None or config is None:

@@ -30,14 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-    from ..dataset_tools.synth.conversations import main_part
-except ImportError:
-    from dataset_tools.synth.conversations import main_part
-try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-    from ..dataset_tools.synth.dataset import load_dataset
-except ImportError:
-    from dataset_tools.synth.dataset import load_dataset
+from mg_env.datasets.conversations import main_part
+from mg_env.datasets import load_dataset
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.metrics import chamfer_cm

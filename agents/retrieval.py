@@ -130,10 +130,7 @@ class RetrievalAgent(Agent):
 def build_index(dataset: str | Path, split: str = "train", hands: list[str] | None = None,
                 objects: list[str] | None = None) -> dict:
     """Arrays of the retrieval index (see the module docstring), one row per train sample."""
-    try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-        from ..dataset_tools.synth.dataset import load_dataset
-    except ImportError:
-        from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
     from mg_env.objects import load_asset
 
     from .samples import make_samples

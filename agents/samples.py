@@ -7,7 +7,7 @@ ground-truth grasp that the dataset's answer holds. The same function makes the 
 and the CVAE's training set from the train split, and the test set from the test split.
 
 Intention targets come from the ground-truth grasp's contact annotation, the way the dataset's
-questions were generated (dataset_tools.synth.conversations):
+questions were generated (mg_env.datasets.conversations):
 - mid level: `named_part` = the part most fingers touch (`main_part`), the part the question names;
 - high level: `named_fingers` = the fingers of the contact text (`contact_fingers`).
 A cross-hand conversation's final request ("What about the Panda gripper?") names no part of its
@@ -21,14 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-    from ..dataset_tools.synth.conversations import POINT_TOKEN, main_part
-except ImportError:
-    from dataset_tools.synth.conversations import POINT_TOKEN, main_part
-try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-    from ..dataset_tools.synth.dataset import GraspDataset, load_dataset
-except ImportError:
-    from dataset_tools.synth.dataset import GraspDataset, load_dataset
+from mg_env.datasets.conversations import POINT_TOKEN, main_part
+from mg_env.datasets import GraspDataset, load_dataset
 
 SPLITS = ("train", "val", "test", "all")
 

@@ -67,10 +67,7 @@ class SynthesisAgent(Agent):
         seed = self._seed_for(object_id, hand)
         t0 = time.process_time()
         if hand in DEX_HANDS:
-            try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-                from ..dataset_tools.synth.optimizer import DexOptimizer, OptimConfig
-            except ImportError:
-                from dataset_tools.synth.optimizer import DexOptimizer, OptimConfig
+            from dataset_tools.synth.optimizer import DexOptimizer, OptimConfig
 
             if hand not in self._optimisers:
                 self._optimisers[hand] = DexOptimizer(hand, OptimConfig(batch=self.batch, steps=self.steps),
@@ -82,10 +79,7 @@ class SynthesisAgent(Agent):
             out = [np.asarray(res["grasps"][i], dtype=np.float64) for i in order]
             self._stats["candidates"] += len(res["grasps"])
         else:
-            try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-                from ..dataset_tools.synth.gripper import AntipodalSampler
-            except ImportError:
-                from dataset_tools.synth.gripper import AntipodalSampler
+            from dataset_tools.synth.gripper import AntipodalSampler
 
             grasps = AntipodalSampler().sample(asset, self.panda_candidates, np.random.default_rng(seed))
             out = [g.to_vector().astype(np.float64) for g in grasps]

@@ -157,10 +157,7 @@ def val_point_error(model, data: Tensors, hp: HandPoints, args: Args, z_scale: f
 
 
 def train(args: Args) -> dict:
-    try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-        from ..dataset_tools.synth.dataset import load_dataset
-    except ImportError:
-        from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     from .common import text_embedder
     from .cvae import CVAEAgent, GraspCodec, build_model

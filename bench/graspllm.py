@@ -1,6 +1,6 @@
 """Multi-GraspLLM speed on this CPU: time per grasp of each decoder, and training tokens/s.
 
-    python bench/graspllm.py [--checkpoint agents/graspllm/checkpoints/cpu_mix_v1] [--n 5] [--threads 1]
+    python bench/graspllm.py [--checkpoint agents/checkpoints/graspllm_cpu_mix_v1] [--n 5] [--threads 1]
 
 Times are process CPU time (time.process_time: wall time on the shared machine measures the neighbours),
 medians over objects x hands, for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
@@ -27,7 +27,7 @@ from agents.graspllm.data import collate, encode_objects
 from agents.graspllm.encoder import EncoderConfig, PointEncoder
 from agents.graspllm.model import GraspLLM
 from agents.graspllm.pretrain import load_encoder
-from dataset_tools.synth.dataset import load_dataset
+from mg_env.datasets import load_dataset
 from mg_env.cache import atomic_write_json
 from mg_env.objects import load_asset
 
@@ -80,7 +80,7 @@ def time_training(model: GraspLLM, steps: int = 4) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=str(ROOT / "agents/graspllm/checkpoints/cpu_mix_v1"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "agents/checkpoints/graspllm_cpu_mix_v1"))
     ap.add_argument("--n", type=int, default=5, help="objects (x 3 hands) per decoder")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "bench/results/graspllm.json"), help="figures file (JSON)")

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # dataset_tools, from a checkout (as bench/synth.py)
-from dataset_tools.synth.dataset import load_dataset  # noqa: E402
+from mg_env.datasets import load_dataset  # noqa: E402
 from mg_env.engines.mujoco import MujocoScene  # noqa: E402
 from mg_env.hands import HANDS  # noqa: E402
 from mg_env.objects import load_asset  # noqa: E402

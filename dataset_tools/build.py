@@ -35,8 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mg_env.cli import int_at_least
+
 from .card import empty_shard_reason
-from .synth.dataset import BUILD_FILE  # written first: the build parameters; marks the folder as ours
+from mg_env.datasets import BUILD_FILE  # written first: the build parameters; marks the folder as ours
 
 DEX_HANDS = ("allegro", "shadow")
 LOCK_FILE = ".lock"
@@ -73,7 +75,7 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     from mg_env.grasp import Grasp
     from .synth.annotate import annotate
     from mg_env.cache import atomic_write_json
-    from .synth.dataset import write_parquet
+    from mg_env.datasets import write_parquet
     from .synth.filter import PhysicsFilter
 
     p = {**default_params(), **(params or {})}
@@ -114,7 +116,7 @@ def grasp_row(asset, hand: str, j: int, g, info: dict, energy: float | None) -> 
     from mg_env.grasp import Grasp
     from mg_env.objects import split_of
     from .synth.annotate import annotate
-    from .synth.conversations import canonical
+    from mg_env.datasets.conversations import canonical
 
     ann = annotate(g, asset, closed=Grasp.from_vector(hand, info["closed_grasp"]))
     oid = asset.object_id
@@ -141,7 +143,7 @@ def reannotate(out: str | Path) -> int:
     from mg_env.grasp import Grasp
     from mg_env.objects import load_asset
     from .synth.annotate import annotate
-    from .synth.dataset import read_rows, write_parquet
+    from mg_env.datasets import read_rows, write_parquet
 
     n = 0
     for path in sorted((Path(out) / "shards").glob("*.parquet")):
@@ -175,9 +177,9 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     """Merge the finished shards into the dataset files; the manifest goes last (the finished marker).
     `recheck_per_hand` kept grasps per hand are re-simulated in fresh envs for the card (0: none)."""
     from mg_env.objects import load_asset
-    from .synth.conversations import make_conversations
+    from mg_env.datasets.conversations import make_conversations
     from mg_env.cache import atomic_write_bytes, atomic_write_json
-    from .synth.dataset import MANIFEST, grasp_bounds, read_rows, write_manifest, write_parquet
+    from mg_env.datasets import MANIFEST, grasp_bounds, read_rows, write_manifest, write_parquet
 
     (out / MANIFEST).unlink(missing_ok=True)  # from here until the new one, the folder is unfinished
     rows, shard_stats = [], []
@@ -413,20 +415,6 @@ def _run_pool(fn, args: list[tuple], workers: int, done, tqdm) -> None:
             if attempt == POOL_RESTARTS:
                 raise
             tqdm.write(f"a worker died ({e}); restarting the pool for the unfinished shards", file=sys.stderr)
-
-
-def int_at_least(lo: int):
-    def parse(s: str) -> int:
-        try:
-            v = int(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {s!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
-        return v
-
-    parse.__name__ = f"integer >= {lo}"
-    return parse
 
 
 def main(argv=None) -> int:

@@ -19,8 +19,8 @@ from tqdm import tqdm
 from mg_env.cache import atomic_write_json
 from mg_env.grasp import Grasp
 from mg_env.envs.grasp_env import MultiGraspEnv
-from .build import int_at_least
-from .synth.dataset import load_dataset
+from mg_env.cli import int_at_least
+from mg_env.datasets import load_dataset
 
 
 def recheck_grasps(grasps: list[tuple[str, str, Grasp]], per_hand: int = 20, seed: int = 0) -> dict:

@@ -28,7 +28,7 @@ def rejudge_shard(src: str, dst: str, object_id: str, hand: str) -> dict:
     from mg_env.objects import load_asset
     from mg_env.protocols import failure_kind
 
-    from .synth.dataset import read_rows, write_parquet
+    from mg_env.datasets import read_rows, write_parquet
     from .synth.filter import PhysicsFilter
 
     name = shard_name(object_id, hand)

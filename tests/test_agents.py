@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.base import available_agents, make_agent, parse_agent_args
+from agents.base import DEFAULT_CHECKPOINTS, available_agents, default_checkpoint, make_agent, parse_agent_args
 from agents.common import hand_centre, rotation_facing, shape_descriptor
 from mg_env.grasp import POSITION_LIMIT, Grasp
 from mg_env.hands import HANDS, get_hand
@@ -76,8 +76,8 @@ def test_unknown_agent_and_bad_arguments_are_clear():
         make_agent("random", standoff=[0.05, 0.01])
     with pytest.raises(ValueError, match="needs dataset"):
         make_agent("retrieval")
-    with pytest.raises(ValueError, match="checkpoint"):
-        make_agent("cvae")
+    with pytest.raises(ValueError, match="no default checkpoint.*cvae"):
+        default_checkpoint("random")
     with pytest.raises(ValueError, match=r"agent 'cvae'.*'bogus'.*its options: \[.*'seed'"):  # the checkpoint path too
         make_agent("cvae", checkpoint="agents/checkpoints/cvae_v0h", bogus=1)
 
@@ -249,3 +249,14 @@ def test_retrieval_can_leave_the_observed_object_out():
     obs = fixture_obs("allegro", "cube_6cm")
     assert {str(plain.index["object"][i]) for i in plain.neighbours(obs, 3)} >= {"cube_6cm"}
     assert {str(agent.index["object"][i]) for i in agent.neighbours(obs, 3)} == {"mug_000"}
+
+
+def test_default_checkpoints_are_in_the_tree_and_load_with_no_path():
+    """One current checkpoint per learned agent, named in the index, loaded when no path is given."""
+    index = (default_checkpoint("cvae").parent / "README.md").read_text()
+    for name, folder in DEFAULT_CHECKPOINTS.items():
+        assert default_checkpoint(name).is_dir() and f"`{folder}`" in index, name
+        assert not list(default_checkpoint(name).rglob("state.pt")), f"{folder}: resume state committed"
+    assert make_agent("cvae").name == "cvae"
+    refined = make_agent("refined", base="random")
+    assert refined.refiner is not None and refined.name == "random+refiner"

@@ -11,7 +11,7 @@ import pytest
 
 from dataset_tools import build as B
 from dataset_tools import recheck as R
-from dataset_tools.synth.dataset import load_dataset, read_rows
+from mg_env.datasets import load_dataset, read_rows
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 TINY = ["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "1"]  # ~6 s of CPU

@@ -10,10 +10,10 @@ from mg_env.hands import get_hand
 from mg_env.objects import load_asset
 
 from dataset_tools import build as B
-from dataset_tools.synth.conversations import (LEVELS, TYPES, canonical, grasp_placeholder, make_conversations,
+from mg_env.datasets.conversations import (LEVELS, TYPES, canonical, grasp_placeholder, make_conversations,
                                                parse_answer)
-from dataset_tools.synth.dataset import load_dataset, read_rows
-from dataset_tools.synth.phrasings import load_phrasings
+from mg_env.datasets import load_dataset, read_rows
+from mg_env.datasets.phrasings import load_phrasings
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 
@@ -153,7 +153,7 @@ def test_datasets_load_by_name_and_regenerate_their_conversations(tmp_path, monk
     file from the grasps and the build seed, with the checksum the manifest recorded."""
     import shutil
 
-    from dataset_tools.synth.dataset import file_digest, load_dataset
+    from mg_env.datasets import file_digest, load_dataset
 
     src = Path(__file__).parents[1] / "datasets" / "multigraspset_v0h"
     dst = tmp_path / "multigraspset_v0h"
@@ -201,7 +201,7 @@ def test_v1_loads_by_name_with_its_counts_splits_and_checksums(monkeypatch):
     """A fresh clone loads the shipped v1 with one call; what it loads is what the build made."""
     from collections import Counter
 
-    from dataset_tools.synth.dataset import DATASET_FILES, file_digest
+    from mg_env.datasets import DATASET_FILES, file_digest
     from mg_env.objects import list_objects, split_of
 
     monkeypatch.chdir(V1.parents[1])  # the checkout's root, as every README command runs

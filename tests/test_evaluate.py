@@ -20,7 +20,7 @@ def samples():
 
 
 def test_samples_are_final_grasp_requests_with_their_ground_truth():
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     ds = load_dataset(FIXTURE)
     all_s = load_samples(FIXTURE, "all")
@@ -42,7 +42,7 @@ def test_samples_are_final_grasp_requests_with_their_ground_truth():
 def test_oracle_gets_cd_zero_and_the_datasets_own_success(samples, tmp_path):
     """CD 0 exactly; success and penetration as a fresh env judges the stored grasps (an independent
     path: plain MultiGraspEnv, no agent, no evaluation code)."""
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
     from mg_env.envs.grasp_env import MultiGraspEnv
 
     summary = evaluate(make_agent("oracle"), samples, tmp_path, seed=0, progress=False)

@@ -16,7 +16,7 @@ from agents.graspllm.encoder import EncoderConfig, PointEncoder, farthest_point_
 from agents.graspllm.model import GraspLLM
 from agents.graspllm.tokens import GraspBinner
 from agents.graspllm.train import build_sets, train
-from dataset_tools.synth.dataset import load_dataset
+from mg_env.datasets import load_dataset
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.objects import load_asset

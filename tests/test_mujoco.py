@@ -279,7 +279,7 @@ FIXTURE = __import__("pathlib").Path(__file__).parent / "fixtures" / "synth_data
 
 
 def test_require_agreement_needs_a_cross_checked_dataset():
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     assert load_dataset(FIXTURE).grasps[0].cross_check is None
     with pytest.raises(ValueError, match="--cross-check mujoco"):
@@ -319,7 +319,7 @@ def test_cross_check_verdicts_match_the_mujoco_env():
 def test_build_with_cross_check(tmp_path):
     """`--cross-check mujoco`: a column per grasp, a card section, and the robust subset on load."""
     from dataset_tools.build import main
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     out = tmp_path / "ds"
     assert main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "1", "--out", str(out),

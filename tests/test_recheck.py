@@ -14,7 +14,7 @@ def test_fixture_grasps_recheck_at_100_percent(tmp_path):
     penetration read 5.5 mm on another machine (the rule is 3 mm). So the mug's grasps are re-checked and
     reported (recheck.json), and only the machine-independent ones are asserted."""
     from dataset_tools.recheck import recheck_grasps
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     cube = [(g.grasp_id, g.object_id, g.grasp) for g in load_dataset(FIXTURE).grasps if g.object_id == "cube_6cm"]
     res = recheck_grasps(cube, per_hand=3)
@@ -31,6 +31,6 @@ def test_fixture_grasps_recheck_at_100_percent(tmp_path):
 def count_by_hand(root) -> dict:
     from collections import Counter
 
-    from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     return dict(Counter(g.hand for g in load_dataset(root).grasps))

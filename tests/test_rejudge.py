@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.rejudge import rejudge
-from dataset_tools.synth.dataset import load_dataset, read_rows, write_parquet
+from mg_env.datasets import load_dataset, read_rows, write_parquet
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 

@@ -1,6 +1,6 @@
 """Multi-GraspLLM as an `Agent`: `make_agent("graspllm", checkpoint=DIR, decode="ar"|"parallel")`.
 
-Without a checkpoint it loads the committed CPU-recipe model (`DEFAULT_CHECKPOINT`). The question is
+Without a checkpoint it loads the committed CPU-recipe model (`agents.base.DEFAULT_CHECKPOINTS`). The question is
 the env's instruction, or "How do you grasp the {object} using the {hand}?" when it is empty (the
 object's category name comes from its id, as a user would name it). `temperature` > 0 samples bins
 (seeded per sample through `Agent.seed`), 0 is greedy.
@@ -16,10 +16,8 @@ import torch
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
-from ..base import Agent, hand_of, register_agent
+from ..base import Agent, default_checkpoint, hand_of, register_agent
 from .model import GraspLLM
-
-DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "cpu_mix_v1"
 
 
 def object_name(object_id: str) -> str:
@@ -37,7 +35,7 @@ class GraspLLMAgent(Agent):
             raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
         if threads:
             torch.set_num_threads(int(threads))
-        self.model = model if model is not None else GraspLLM.load(checkpoint or DEFAULT_CHECKPOINT)
+        self.model = model if model is not None else GraspLLM.load(checkpoint or default_checkpoint("graspllm"))
         self.decode, self.temperature = decode, float(temperature)
         self.hands = tuple(self.model.binner.hands)
         self.gen = torch.Generator().manual_seed(0)

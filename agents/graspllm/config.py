@@ -1,7 +1,7 @@
 """Recipes: `tiny` (tests, seconds), `cpu` (this 2-core machine), `paper` (section 5.2, for a GPU).
 
 Every number with its reason. The CPU recipe is shaped by measured speed: SmolLM2-135M forward +
-backward at ~135 tokens/s on 2 cores with all 30 layers (RESEARCH.md section 6); 8 layers + LoRA
+backward at ~135 tokens/s on 2 cores with all 30 layers; 8 layers + LoRA
 measured ~440 tokens/s on ONE core here, so it truncates the LLM, keeps 64 point tokens (paper: 512),
 uses short prompts (no system prompt) and caps each stage's steps on a subset of conversations.
 """
@@ -17,7 +17,7 @@ class GraspLLMConfig:
     n_layers: int = 8  # decoder blocks kept (0 = all 30); 8 blocks ~3x the tokens/s of 30 on CPU
     n_last: int = 4  # of those, how many are the LM's LAST blocks (the rest its first): 8 = 4 + 4 starts at
     # text CE ~14 nats on the fixture, the first 8 alone at ~23 (the last blocks make the logits)
-    encoder: str = "agents/graspllm/checkpoints/encoder_cpu"  # pretrained frozen point encoder folder ("" = random, tiny)
+    encoder: str = "agents/checkpoints/graspllm_cpu_mix_v1/encoder"  # pretrained frozen point encoder folder ("" = random, tiny)
     n_bins: int = 384  # paper's default (ablation 256 / 512)
     hand_token: bool = True  # ablation flag: the answer carries <hand:X> before the bins
     scale_token: bool = True  # ablation flag: <scale> token carrying the cloud's normalisation factor
@@ -64,7 +64,7 @@ CONFIGS: dict[str, GraspLLMConfig] = {
     # Paper section 5.2: full depth, 3 + 3 epochs, all data; full fine-tuning is replaced by LoRA r=64
     # (the paper fine-tunes Vicuna-7B fully; with a 135M model either fits a GPU). Needs an encoder
     # pretrained with 512 groups x 384 (pretrain.py --n-points 8192 --n-groups 512 --width 384 --depth 12).
-    "paper": GraspLLMConfig(n_layers=0, n_last=0, encoder="agents/graspllm/checkpoints/encoder_paper", lora_rank=64,
+    "paper": GraspLLMConfig(n_layers=0, n_last=0, encoder="outputs/encoder_paper", lora_rank=64,
                             lora_alpha=128, stage2_lr=2e-4, warmup_steps=100, batch_size=16, max_len=1024, threads=8),
 }
 

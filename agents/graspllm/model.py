@@ -22,6 +22,7 @@ from safetensors.torch import load_file, save_file
 from mg_env.cache import atomic_write_json
 from mg_env.hands import get_hand
 
+from ..base import CHECKPOINT_DIR
 from .config import GraspLLMConfig
 from .data import IGNORE, POINT_SLOT, Formatter
 from .encoder import EncoderConfig, PointEncoder
@@ -29,12 +30,13 @@ from .llm import add_lora, load_llm
 from .pretrain import load_encoder, save_encoder
 from .tokens import GraspBinner, Vocab
 
-REPO = Path(__file__).resolve().parents[2]
-
-
 def repo_path(p: str) -> Path:
-    """A config path as given, else relative to the repository (configs name repo-relative folders)."""
-    return Path(p) if Path(p).is_absolute() or Path(p).exists() else REPO / p
+    """A config path as given; "agents/checkpoints/..." (how configs name the shipped encoder) is found
+    in the installed checkpoint folder from any working directory."""
+    shipped = "agents/checkpoints/"
+    if not Path(p).is_absolute() and not Path(p).exists() and p.startswith(shipped):
+        return CHECKPOINT_DIR / p[len(shipped):]
+    return Path(p)
 
 
 TINY_ENCODER = EncoderConfig(n_points=256, n_groups=16, group_size=16, width=32, depth=1, heads=2)

@@ -1,6 +1,6 @@
 """Pretrain the point encoder on the object library (Point-MAE masked modelling), then a linear probe.
 
-    python -m agents.graspllm.pretrain --out agents/graspllm/checkpoints/encoder_cpu --minutes 15
+    python -m agents.graspllm.pretrain --out outputs/encoder_cpu --minutes 15
 
 Only TRAIN-split objects are seen in pretraining (all categories + primitives), so the probe's
 held-out val/test objects and the grasp test split stay unseen. Augmentations: rotation about z,
@@ -174,7 +174,7 @@ def load_encoder(path: str | Path) -> PointEncoder:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="agents/graspllm/checkpoints/encoder_cpu")
+    ap.add_argument("--out", default="outputs/encoder_cpu")
     ap.add_argument("--minutes", type=float, default=15.0, help="time box (process CPU time is logged too)")
     ap.add_argument("--max-steps", type=int, default=100_000)
     ap.add_argument("--seed", type=int, default=0)

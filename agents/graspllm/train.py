@@ -1,7 +1,7 @@
 """Two-stage training of Multi-GraspLLM on a dataset folder's conversations (paper section 4.3).
 
     python -m agents.graspllm.train --config cpu --data /work/data/multigraspset_v0h \\
-        --out agents/graspllm/checkpoints/cpu_mix
+        --out outputs/graspllm_cpu_mix
     python -m agents.graspllm.train --config tiny --data tests/fixtures/synth_dataset --out /tmp/tiny
 
 Stage 1 (alignment): LLM frozen; adaptor, scale MLP, special-token rows and the one-pass decoder head
@@ -155,10 +155,7 @@ def plot_curves(log: list, path: Path) -> None:
 
 
 def train(config: str, data: str, out: str, hands: list[str] | None = None, overrides: dict | None = None) -> dict:
-    try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-        from ...dataset_tools.synth.dataset import load_dataset
-    except ImportError:
-        from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     cfg = get_config(config, **(overrides or {}))
     torch.set_num_threads(cfg.threads)
@@ -209,7 +206,7 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="cpu", help="tiny | cpu | paper")
-    ap.add_argument("--data", required=True, help="dataset folder (dataset_tools.synth.dataset layout)")
+    ap.add_argument("--data", required=True, help="dataset folder (mg_env.datasets layout)")
     ap.add_argument("--out", required=True, help="checkpoint folder (also holds the resumable state)")
     ap.add_argument("--hands", nargs="*", default=None, help="train on these hands only (-split models)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields")

@@ -20,7 +20,7 @@ import torch
 
 from mg_env.grasp import Grasp
 
-from ..base import Agent, make_agent, register_agent
+from ..base import Agent, default_checkpoint, make_agent, register_agent
 from .features import REFINER_HANDS, apply_residual, refiner_features, residual_bounds
 from .gate import HoldGate, load_gate, stored_threshold
 from .policy import RefinerPolicy
@@ -53,8 +53,8 @@ class Refined(Agent):
                  gate: HoldGate | str | Path | None = None, gate_threshold: float | None = None):
         if isinstance(base, str):
             base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
-        if refiner is None:
-            raise ValueError("refined agent needs refiner=FOLDER (a checkpoint of agents.refiner.train)")
+        if refiner is None:  # the documented default (agents/checkpoints/README.md)
+            refiner = default_checkpoint("refined")
         self.base = base
         self.refiner = refiner if isinstance(refiner, RefinerPolicy) else load_refiner(refiner)
         if gate_threshold is None:

@@ -8,7 +8,7 @@ Supervised on physics verdicts: the records of `agents.evaluate` runs of the bas
 objects (each record: object, hand, the proposed grasp and env.step's success). It sees what the
 refiner sees (features.refiner_features of the proposal on the object's observed cloud).
 
-    python -m agents.refiner.gate --runs outputs/v1/train_retrieval_loo --out agents/checkpoints/gate_v1 \
+    python -m agents.refiner.gate --runs outputs/v1/train_retrieval_loo --out outputs/gate_v1 \
         --select outputs/v1/val_retrieval outputs/v1/val_retrieval_refiner_v1
 
 `--select BASE REFINED`: two evaluation runs on the same VAL samples, of the base and of the ungated
@@ -39,7 +39,7 @@ from .policy import WIDTH, ProposalNet
 @dataclass
 class GateArgs:
     runs: tuple[str, ...] = ()  # agents.evaluate folders of the base agent on train objects
-    out: str = "agents/checkpoints/gate"
+    out: str = "outputs/gate"
     holdout: float = 0.2  # share of the train OBJECTS held out to pick the epoch (never the val/test split);
     # 0: the fit loss picks it
     epochs: int = 300  # full-batch epochs; the held-out loss picks the best one (a few hundred samples overfit fast)

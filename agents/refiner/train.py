@@ -2,7 +2,7 @@
 
     python -m agents.refiner.train --bases 'retrieval:{"checkpoint": "R"}' --dataset datasets/multigraspset_v1 \
         --leave-one-out --instructions-per-object 4 --hands allegro shadow panda --num-envs 3 \
-        --minutes 60 --out agents/checkpoints/refiner_v2          # R: v1's retrieval agent, saved
+        --minutes 60 --out outputs/refiner          # R: v1's retrieval agent, saved
 
 One file, arguments at the top (CleanRL style). Each env process holds a `RefineEnv` of one hand
 (env i: hands[i % len(hands)]) that picks one of the base agents per episode. An episode
@@ -126,12 +126,8 @@ def train_objects(args: Args) -> list[str]:
     round robin over categories."""
     if args.objects:
         return list(args.objects)
-    try:
-        from ...dataset_tools.build import choose_objects  # installed wheel
-        from ...dataset_tools.synth.dataset import load_dataset
-    except ImportError:
-        from dataset_tools.build import choose_objects
-        from dataset_tools.synth.dataset import load_dataset
+    from dataset_tools.build import choose_objects
+    from mg_env.datasets import load_dataset
     from mg_env.objects import list_objects, split_of
 
     fitted = set() if args.leave_one_out else {r.object_id for r in load_dataset(args.dataset).grasps}

@@ -5,7 +5,7 @@ hand-picked: a surface point of a finger link is "palm side" when its outward no
 way the point moves when the fingers close (the hand's `squeeze` direction), i.e. the surface
 that meets the object. Palm points are those whose normal is within 45 deg of the approach axis.
 Candidates are thinned per link with farthest-point sampling. The result is stored as JSON: the
-built-in hands' files ship as package data in `mg_env/assets/contact_candidates/<hand>.json`
+built-in hands' files ship as package data in `assets/contact_candidates/<hand>.json`
 (regenerate with `python -m dataset_tools.synth.contacts`); a hand without one (a newly added hand)
 is derived once and cached in `cache_dir("contact_candidates")`.
 """
@@ -13,16 +13,16 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from importlib.resources import files
 from pathlib import Path
 
 import numpy as np
 
 from mg_env.cache import cache_dir
+from mg_env.paths import asset_path
 from mg_env.hands import HandSpec, get_hand
 from mg_env.hands.surface import hand_points
 
-ASSET_DIR = files("mg_env").joinpath("assets", "contact_candidates")  # package data (a Traversable)
+ASSET_DIR = asset_path("contact_candidates")  # shipped data (mg_env.paths)
 PER_FINGER_LINK = 8  # candidates kept per finger link (DexGraspNet uses ~140 per hand)
 PER_PALM_LINK = 12
 MIN_ALIGN = 0.5  # cos(60 deg) between outward normal and closing motion

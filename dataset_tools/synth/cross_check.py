@@ -97,7 +97,7 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    from .dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     ap = argparse.ArgumentParser(prog="python -m dataset_tools.synth.cross_check", description=main.__doc__.split("\n")[0])
     ap.add_argument("dataset")

@@ -55,10 +55,7 @@ def _request_for(turns: list[dict], hand: str) -> str:
 
 def from_dataset(root: Path) -> list[Entry]:
     """One entry per kept grasp of a dataset folder, with the conversations that reference it."""
-    try:  # installed wheel: mg_env.dataset_tools; checkout: the top-level dataset_tools
-        from ..dataset_tools.synth.dataset import load_dataset
-    except ImportError:
-        from dataset_tools.synth.dataset import load_dataset
+    from mg_env.datasets import load_dataset
 
     ds = load_dataset(root)
     convs: dict[str, list] = {}

@@ -1,6 +1,6 @@
 """The phrasing table: templates with {slots}, in JSON, user-extensible.
 
-Sources, merged in order (lists with the same key are concatenated): `mg_env/assets/phrasings/*.json`
+Sources, merged in order (lists with the same key are concatenated): `assets/phrasings/*.json`
 (package data, sorted by name), then the files named in the MG_PHRASINGS environment variable (os.pathsep
 separated), then `extra` paths passed by the caller.
 """
@@ -9,10 +9,11 @@ from __future__ import annotations
 import json
 import os
 import string
-from importlib.resources import files
 from pathlib import Path
 
-PHRASING_DIR = files("mg_env").joinpath("assets", "phrasings")  # package data (a Traversable)
+from mg_env.paths import asset_path
+
+PHRASING_DIR = asset_path("phrasings")  # shipped data (mg_env.paths)
 KEYS = ("grasp_low", "grasp_mid", "grasp_high", "answer", "describe_q", "describe_a", "cross_hand")
 SLOTS = {"object", "hand", "part", "contacts", "parts", "n_parts", "grasp"}
 
