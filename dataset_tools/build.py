@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -55,6 +56,35 @@ def shard_name(object_id: str, hand: str) -> str:
 def shard_path(out: str | Path, object_id: str, hand: str, ext: str) -> Path:
     """DIR/shards/<object>__<hand><ext>: ".parquet" (the rows) or ".json" (the stats: the finished marker)."""
     return Path(out) / "shards" / (shard_name(object_id, hand) + ext)
+
+
+def shard_rows(out: str | Path, object_id: str, hand: str) -> list[dict]:
+    """The rows of a finished shard. A shipped dataset keeps one copy of its grasps: only the shards'
+    .json (which pairs are finished, with their stats) beside grasps.parquet, whose rows of the pair
+    stand in for the shard's .parquet; they must number the shard's n_kept."""
+    from mg_env.datasets import read_rows
+
+    path = shard_path(out, object_id, hand, ".parquet")
+    if path.exists():
+        return read_rows(path)
+    merged = Path(out) / "grasps.parquet"
+    if not merged.exists():
+        raise FileNotFoundError(f"{path}: a finished shard without its rows, and no grasps.parquet to take them from")
+    rows = [r for r in _merged_rows(str(merged), merged.stat().st_mtime_ns) if
+            r["object_id"] == object_id and r["hand"] == hand]
+    want = json.loads(shard_path(out, object_id, hand, ".json").read_text())["n_kept"]
+    if len(rows) != want:
+        raise ValueError(f"{shard_name(object_id, hand)}: grasps.parquet holds {len(rows)} of its rows, its .json "
+                         f"says {want}: rebuild the shard (delete {path.with_suffix('.json').name})")
+    return [dict(r) for r in rows]
+
+
+@functools.lru_cache(maxsize=2)
+def _merged_rows(path: str, mtime_ns: int) -> tuple[dict, ...]:
+    """grasps.parquet read once per version of the file (a finalize asks for every shard of it)."""
+    from mg_env.datasets import read_rows
+
+    return tuple(read_rows(Path(path)))
 
 
 def shard_seed(seed: int, object_id: str, hand: str) -> int:
@@ -143,11 +173,12 @@ def reannotate(out: str | Path) -> int:
     from mg_env.grasp import Grasp
     from mg_env.objects import load_asset
     from .synth.annotate import annotate
-    from mg_env.datasets import read_rows, write_parquet
+    from mg_env.datasets import write_parquet
 
     n = 0
-    for path in sorted((Path(out) / "shards").glob("*.parquet")):
-        rows = read_rows(path)
+    for done in sorted((Path(out) / "shards").glob("*.json")):
+        s = json.loads(done.read_text())
+        rows, path = shard_rows(out, s["object_id"], s["hand"]), done.with_suffix(".parquet")
         for r in rows:  # contacts of the hand as closed (shards built before that column: as stored)
             closed = Grasp.from_vector(r["hand"], r["closed_grasp"]) if r.get("closed_grasp") is not None else None
             r.update(annotate(Grasp.from_vector(r["hand"], r["grasp"]), load_asset(r["object_id"]), closed=closed))
@@ -185,7 +216,7 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     rows, shard_stats = [], []
     for o in objects:
         for h in hands:
-            rows += read_rows(shard_path(out, o, h, ".parquet"))
+            rows += shard_rows(out, o, h)
             shard_stats.append(json.loads(shard_path(out, o, h, ".json").read_text()))
     parts = {o: list(load_asset(o).part_names) for o in objects}
     convs = make_conversations(rows, parts, seed=seed, rewrite=rewrite)

@@ -16,13 +16,15 @@ import shutil
 import sys
 from pathlib import Path
 
-from .build import BUILD_FILE, finalize, shard_name
+from mg_env.datasets import write_parquet
+
+from .build import BUILD_FILE, finalize, shard_name, shard_path, shard_rows
 
 HANDS = ("allegro", "shadow", "panda")
 
 
 def complete_objects(src: Path, hands) -> list[str]:
-    done = {p.stem for p in (src / "shards").glob("*.json") if p.with_suffix(".parquet").exists()}
+    done = {p.stem for p in (src / "shards").glob("*.json")}
     objects = {name.partition("__")[0] for name in done}
     return sorted(o for o in objects if all(shard_name(o, h) in done for h in hands))
 
@@ -37,11 +39,11 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
         for o in complete_objects(src, hands):
             if o in taken:
                 continue
-            for h in hands:
-                for ext in (".parquet", ".json"):  # the .json last: it marks the shard finished
-                    name = shard_name(o, h) + ext
-                    shutil.copyfile(src / "shards" / name, out / "shards" / (name + ".tmp"))
-                    (out / "shards" / (name + ".tmp")).replace(out / "shards" / name)
+            for h in hands:  # the rows first (atomically), the .json last: it marks the shard finished
+                write_parquet(shard_path(out, o, h, ".parquet"), shard_rows(src, o, h))
+                name = shard_name(o, h) + ".json"
+                shutil.copyfile(src / "shards" / name, out / "shards" / (name + ".tmp"))
+                (out / "shards" / (name + ".tmp")).replace(out / "shards" / name)
             taken[o] = str(src)
     if not taken:
         raise SystemExit("merge: no object is finished for all hands in the sources")

@@ -17,7 +17,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from .build import BUILD_FILE, finalize, grasp_row, shard_name
+from .build import BUILD_FILE, finalize, grasp_row, shard_name, shard_rows
 from .merge import HANDS, complete_objects
 
 
@@ -28,7 +28,7 @@ def rejudge_shard(src: str, dst: str, object_id: str, hand: str) -> dict:
     from mg_env.objects import load_asset
     from mg_env.protocols import failure_kind
 
-    from mg_env.datasets import read_rows, write_parquet
+    from mg_env.datasets import write_parquet
     from .synth.filter import PhysicsFilter
 
     name = shard_name(object_id, hand)
@@ -36,7 +36,7 @@ def rejudge_shard(src: str, dst: str, object_id: str, hand: str) -> dict:
     if out.with_suffix(".json").exists():
         return json.loads(out.with_suffix(".json").read_text())
     src_stats = json.loads((Path(src) / "shards" / f"{name}.json").read_text())
-    rows = read_rows(Path(src) / "shards" / f"{name}.parquet")
+    rows = shard_rows(src, object_id, hand)
     asset = load_asset(object_id)
     filt = PhysicsFilter(hand, object_id)
     kept, failures = [], Counter()

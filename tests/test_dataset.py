@@ -127,6 +127,27 @@ def test_interrupted_build_resumes_to_same_result(tmp_path):
     assert sa["per_hand"] == sb["per_hand"]
 
 
+def test_a_shipped_dataset_keeps_one_copy_of_its_grasps_and_still_finalizes(tmp_path):
+    """Shipped datasets keep the shards' .json and grasps.parquet only: the build takes a finished
+    shard's rows from grasps.parquet, so finalizing again gives the same rows; a count that disagrees
+    with the shard's .json is refused, naming the shard."""
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(FIXTURE, root)
+    before = read_rows(root / "grasps.parquet")
+    for p in (root / "shards").glob("*.parquet"):
+        p.unlink()
+    build = json.loads((root / "build.json").read_text())
+    B.finalize(root, build["objects"], build["hands"], build["seed"], request=build, recheck_per_hand=0)
+    assert read_rows(root / "grasps.parquet") == before
+    assert len(load_dataset(root).grasps) == len(before)
+    stats = root / "shards" / "mug_000__panda.json"
+    stats.write_text(json.dumps({**json.loads(stats.read_text()), "n_kept": 99}))
+    with pytest.raises(ValueError, match="mug_000__panda: grasps.parquet holds .* its .json says 99"):
+        B.shard_rows(root, "mug_000", "panda")
+
+
 @pytest.mark.slow
 def test_ray_build_matches_local(tmp_path):
     ray = pytest.importorskip("ray")
@@ -189,7 +210,8 @@ def test_committed_v1_shards_match_their_build_so_any_machine_can_continue_it():
         s = json.loads(path.read_text())
         assert (s["k"], s["params"]) == (build["grasps_per_object"], build["params"]), path.name
         assert s["seed"] == B.shard_seed(build["seed"], s["object_id"], s["hand"]), path.name
-        rows = read_rows(path.with_suffix(".parquet"))
+        assert not path.with_suffix(".parquet").exists(), "one copy of the grasps: grasps.parquet"
+        rows = B.shard_rows(root, s["object_id"], s["hand"])
         assert len(rows) == s["n_kept"] <= 8 and all(r["split"] in ("train", "val", "test") for r in rows)
 
 

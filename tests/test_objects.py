@@ -1,5 +1,4 @@
 """Object library: procedural categories, point clouds, coacd cache, splits, registry speed."""
-import time
 
 import numpy as np
 import pytest
@@ -108,21 +107,16 @@ def test_coacd_cache_hit_on_second_load(tmp_path):
     assert a.hulls is None
     path = hull_cache_path(a.mesh)
     assert not path.exists()
-    t0 = time.perf_counter()
     hulls = a.collision_hulls
-    t_first = time.perf_counter() - t0
     assert path.exists() and len(hulls) >= 2, "L shape needs at least two convex pieces"
     assert all(h.dtype == np.float32 and h.shape[1] == 3 for h in hulls)
     O.load_asset.cache_clear()
-    t0 = time.perf_counter()
     b = O.load_asset(oid)
+    assert b.hulls is not None  # filled from the disk cache by load_asset, not recomputed (timing: bench/imports.py)
     hulls2 = b.collision_hulls
-    t_second = time.perf_counter() - t0
-    assert b.hulls is not None  # filled from the disk cache by load_asset
     assert len(hulls2) == len(hulls)
     for h1, h2 in zip(hulls, hulls2):
         np.testing.assert_array_equal(h1, h2)
-    assert t_second < t_first / 5 and t_second < 0.2, (t_first, t_second)
     # the hull pieces cover the object
     vol = sum(trimesh.convex.convex_hull(h).volume for h in hulls2)
     assert vol >= 0.95 * b.volume
@@ -150,29 +144,26 @@ def test_splits_deterministic_disjoint_80_10_10():
         O.list_objects(split="training")
 
 
-def test_list_objects_fast_and_categories():
+def test_list_objects_and_categories():
     O._procedural.cache_clear()
-    t0 = time.perf_counter()
-    ids = O.list_objects()
-    dt = time.perf_counter() - t0
-    assert dt < 0.05, dt
+    ids = O.list_objects()  # its speed (target 50 ms) is measured by bench/imports.py
     assert len(ids) == len(set(ids)) >= 304 and "cube_4cm" in ids
     assert set(CATEGORIES) <= set(O.list_categories())
 
 
-def test_import_is_fast_and_generates_nothing():
+def test_import_and_listing_generate_nothing():
+    """Importing the library and listing it build no mesh (its import time: bench/imports.py)."""
     import subprocess
     import sys
 
-    code = ("import time,sys;import trimesh,numpy;t=time.perf_counter();import mg_env.objects as O;"
-            "dt=time.perf_counter()-t;O.list_objects();import mg_env.objects.procedural as P;"
-            "print(dt, P.generator_key.cache_info().currsize)")
+    code = ("import mg_env.objects as O; O.list_objects(); import mg_env.objects.procedural as P;"
+            "print(P.generator_key.cache_info().currsize)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert float(out[0]) < 0.5 and out[1] == "0"
+    assert out[-1] == "0"
 
 
 def test_plot_asset(tmp_path):
-    from mg_env.objects.viz import plot_asset
+    from mg_env.vis.objects import plot_asset
 
     p = plot_asset(O.load_asset("kettle_000"), tmp_path / "kettle.png")
     assert p.exists() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
