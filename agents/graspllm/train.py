@@ -1,8 +1,8 @@
 """Two-stage training of Multi-GraspLLM on a dataset folder's conversations (paper section 4.3).
 
-    python -m agents.graspllm.train --config cpu --data /work/data/multigraspset_v0h \\
+    python -m agents.graspllm.train --config cpu --data datasets/multigraspset_v0h \\
         --out outputs/graspllm_cpu_mix
-    python -m agents.graspllm.train --config tiny --data tests/fixtures/synth_dataset --out /tmp/tiny
+    python -m agents.graspllm.train --config tiny --data tests/fixtures/synth_dataset --out outputs/tiny
 
 Stage 1 (alignment): LLM frozen; adaptor, scale MLP, special-token rows and the one-pass decoder head
 train on single-round grasp conversations. Stage 2 (instruction tuning): + LoRA on the LLM, all
