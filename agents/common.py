@@ -103,7 +103,8 @@ class TextEmbedder:
 
     def embed(self, texts: list[str], batch: int = 64) -> np.ndarray:
         """(N, 384) float32 unit vectors; each distinct text is embedded once per process."""
-        todo = sorted({t for t in texts if t not in self._cache})
+        # texts of similar length share a batch: less padding (the mean-pooled vectors do not depend on it)
+        todo = sorted({t for t in texts if t not in self._cache}, key=lambda t: (len(t), t))
         torch = self.torch
         for k in range(0, len(todo), batch):
             chunk = todo[k:k + batch]

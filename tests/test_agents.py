@@ -260,3 +260,32 @@ def test_default_checkpoints_are_in_the_tree_and_load_with_no_path():
     assert make_agent("cvae").name == "cvae"
     refined = make_agent("refined", base="random")
     assert refined.refiner is not None and refined.name == "random+refiner"
+
+
+def test_retrieval_index_is_cached_on_disk_by_dataset_and_settings(tmp_path, monkeypatch):
+    """The second construction reads the index from the cache (no embedding, no cloud); another
+    setting or a changed dataset file is another key, and a file that no longer matches its checksum
+    is refused rather than served from the cache."""
+    import shutil
+
+    import agents.retrieval as R
+
+    monkeypatch.setenv("MG_ENV_CACHE", str(tmp_path / "cache"))
+    first = make_agent("retrieval", dataset=str(FIXTURE), split="all")
+    assert len(list((tmp_path / "cache" / "retrieval").glob("*.npz"))) == 1
+
+    def no_build(*a, **k):
+        raise AssertionError("index rebuilt although cached")
+
+    monkeypatch.setattr(R, "build_index", no_build)
+    second = make_agent("retrieval", dataset=str(FIXTURE), split="all")
+    assert set(first.index) == set(second.index)
+    for k in first.index:
+        np.testing.assert_array_equal(first.index[k], second.index[k])
+    assert R.index_key(FIXTURE, "all", ["panda"]) != R.index_key(FIXTURE, "all")
+    copy = tmp_path / "ds"
+    shutil.copytree(FIXTURE, copy)
+    assert R.index_key(copy, "all") == R.index_key(FIXTURE, "all")  # content, not the folder's name
+    (copy / "bounds.json").write_text("{}")
+    with pytest.raises(ValueError, match="bounds.json changed since the build"):
+        R.index_key(copy, "all")
