@@ -20,12 +20,12 @@ from scipy.spatial.transform import Rotation
 
 from mg_env import Grasp
 from mg_env.engines.mujoco import MujocoConfig, MujocoScene
+from mg_env.engines.physx import GraspScene
 from mg_env.hands import HANDS
 from mg_env.objects import load_asset
 from mg_env.physics import PhysicsConfig
 from mg_env.protocols import run_trial
 from mg_env.reference_grasps import good_grasps
-from mg_env.sim import GraspScene
 
 
 def perturbed(g: Grasp, n: int, rng: np.random.Generator) -> list[Grasp]:

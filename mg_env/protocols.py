@@ -13,14 +13,9 @@ hand link touching after closing) is judged without loads; the others are loaded
 - "six_directions" (DexGraspNet): the same loads along the six WORLD axes, drift only.
 - "lift" (legacy, credits carries): gravity down, the wrist lifts `lift_height` and holds.
 
-The engine ("scene") interface, implemented by `mg_env.sim.GraspScene` (PhysX) and by
-`mg_env.engines.mujoco.MujocoScene`: `spec`, `physics`, `object_origin`, `reset()`, `set_object(asset)`,
-`object_mass()`, `place_object(pose=None)`, `set_hand(T_world, tree_q)`, `set_targets(T_world, tree_q)`,
-`control_step(object_force=None)`, `n_steps` (engine steps so far), `object_pose()`, `link_pose(name)`,
-`tree_q()` (tree joint positions, `HandSpec.tree.active_joint_names` order),
-`hand_object_contacts() -> [(link, separation m, force)]`, `probe_contacts()` (the same for the hand
-and object as placed, nothing moved), `get_state()`, `set_state(state)`, `close()`.
-The engine has no gravity: every load, gravity included, is a force on the object's centre of mass.
+The engine interface is `mg_env.engines.Scene`, implemented by `mg_env.engines.physx.GraspScene`
+(PhysX) and `mg_env.engines.mujoco.MujocoScene`. The engine has no gravity: every load, gravity
+included, is a force on the object's centre of mass.
 """
 from __future__ import annotations
 
@@ -29,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .engines import Scene
 from .grasp import Grasp
 from .hands import HandSpec
 from .physics import GRAVITY, PhysicsConfig
@@ -44,7 +40,7 @@ WORLD_DIRECTIONS = [(s * _AXES[i], f"world {'+' if s > 0 else '-'}{_AXIS_NAMES[i
 class Trial:
     """What one trial needs, and what it has measured so far."""
 
-    scene: object
+    scene: Scene
     spec: HandSpec
     physics: PhysicsConfig
     grasp: Grasp
@@ -222,7 +218,7 @@ def untested(protocol: str) -> dict:
             "lift_height": 0.0, "directions_tested": 0}
 
 
-def run_trial(scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: list | None = None) -> dict:
+def run_trial(scene: Scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, frames: list | None = None) -> dict:
     """One physical trial of a validated `grasp` on the scene's object; returns the env's `info`."""
     if protocol not in RUNNERS:
         raise ValueError(f"protocol {protocol!r} is not one of {PROTOCOLS}")

@@ -30,7 +30,7 @@ def _rot_err(Ra, Rb):
 @pytest.mark.parametrize("hand", HANDS)
 def test_matches_sapien(hand):
     from mg_env.physics import PhysicsConfig
-    from mg_env.sim import GraspScene
+    from mg_env.engines.physx import GraspScene
 
     spec = get_hand(hand)
     scene = GraspScene(spec, PhysicsConfig())

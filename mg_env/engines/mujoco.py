@@ -1,12 +1,13 @@
 """`MujocoScene`: the grasp-trial scene in MuJoCo, a second judge independent of PhysX.
 
-It offers the same small interface as the PhysX `mg_env.sim.GraspScene`, so the engine-neutral
-protocols (`mg_env.protocols`) run unchanged on it: `MultiGraspEnv(..., engine="mujoco")`.
+It implements the engine interface (`mg_env.engines.Scene`) as the PhysX `mg_env.engines.physx.GraspScene`
+does, so the engine-neutral protocols (`mg_env.protocols`) run unchanged on it:
+`gymnasium.make(..., engine="mujoco", engine_config={"cone": "pyramidal"})`.
 
 What is shared with the PhysX scene and what is not:
 - Shared: the protocol, the success rules, the object (its CoACD hulls, its real mass and inertia),
   friction, the wrist and finger drive gains, the wrist parametrisation (x, y, z slides, then
-  hinges about x, y, z = intrinsic XYZ Euler angles, `mg_env.sim.wrist_qpos`), no gravity in the
+  hinges about x, y, z = intrinsic XYZ Euler angles, `mg_env.engines.physx.wrist_qpos`), no gravity in the
   engine (the protocol applies every load to the object), hand self-collision off.
 - Independent: the contact model and solver (MuJoCo's soft convex contacts), and the hand model,
   which MuJoCo builds itself from the installed files: Allegro and the Panda gripper through
@@ -19,6 +20,7 @@ Every MuJoCo parameter is in `MujocoConfig`, with its value and the reason for i
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import asdict, dataclass, fields, replace
 
@@ -28,7 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from ..hands import HandSpec, package_dir
 from ..physics import PhysicsConfig
-from ..sim import WRIST_JOINTS, wrist_qpos
+from .physx import WRIST_JOINTS, wrist_qpos
 
 OBJECT_BODY = "object"
 HAND = "hand/"  # prefix of every hand element in the scene (tree names: link "base_link" is body "hand/base_link")
@@ -40,7 +42,11 @@ GROUND_BITS = (3, 3)  # the ground catches the object (and would stop the hand)
 
 @dataclass(frozen=True)
 class MujocoConfig:
-    """MuJoCo's own parameters; everything shared with PhysX (friction, gains, times) is in `PhysicsConfig`."""
+    """MuJoCo's own parameters; everything shared with PhysX (friction, gains, times) is in `PhysicsConfig`.
+
+    Set through the env as a dict of overrides, `engine_config={...}` next to `engine="mujoco"`; an
+    unknown field or a value out of its range is a ValueError naming the field and what it allows.
+    """
 
     sim_hz: float = 240.0  # engine steps per second, PhysX's rate. With the implicit drives below, 240, 480
     #                        and 960 Hz gave the same counts (accepted, both kinds of disagreement with
@@ -79,18 +85,14 @@ class MujocoConfig:
     tolerance: float = 1e-8  # MuJoCo's default
 
     def __post_init__(self) -> None:
-        checks = [("sim_hz", self.sim_hz > 0, "> 0"), ("impratio", self.impratio >= 1, ">= 1"),
-                  ("noslip_iterations", self.noslip_iterations >= 0, ">= 0"),
-                  ("condim", self.condim in (1, 3, 4, 6), "one of 1, 3, 4, 6"),
-                  ("torsional_friction", self.torsional_friction >= 0, ">= 0"),
-                  ("contact_margin", self.contact_margin >= 0, ">= 0"),
-                  ("integrator", self.integrator in ("euler", "implicit", "implicitfast", "rk4"),
-                   "euler, implicit, implicitfast or rk4"),
-                  ("cone", self.cone in ("pyramidal", "elliptic"), "pyramidal or elliptic"),
-                  ("iterations", self.iterations >= 1, ">= 1")]
-        for name, ok, allowed in checks:
-            if not ok:
-                raise ValueError(f"MujocoConfig.{name}={getattr(self, name)!r}: must be {allowed}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, list):  # a JSON override gives lists for the tuples
+                v = tuple(v)
+                object.__setattr__(self, f.name, v)
+            ok, allowed = _ALLOWED[f.name]
+            if not ok(v):
+                raise ValueError(f"MujocoConfig.{f.name} must be {allowed}, got {v!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -106,8 +108,49 @@ class MujocoConfig:
         known = {f.name for f in fields(cls)}
         bad = set(value) - known
         if bad:
-            raise ValueError(f"mujoco config: unknown parameter(s) {sorted(bad)}; allowed: {sorted(known)}")
+            raise ValueError(f"MujocoConfig: unknown parameter(s) {sorted(bad)}; allowed: {sorted(known)}")
         return replace(cls(), **value)
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _integer(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _numbers(v, n: int) -> bool:
+    return isinstance(v, tuple) and len(v) == n and all(_number(x) for x in v)
+
+
+def _solimp(v) -> bool:
+    """MuJoCo's impedance (dmin, dmax, width m, midpoint, power): dmin, dmax and midpoint are fractions."""
+    return _numbers(v, 5) and 0 < v[0] < 1 and 0 < v[1] < 1 and v[2] > 0 and 0 < v[3] < 1 and v[4] >= 1
+
+
+INTEGRATORS = ("euler", "implicit", "implicitfast", "rk4")
+CONES = ("pyramidal", "elliptic")
+# Each field's test and its allowed values in words (the ValueError names both).
+_ALLOWED = {
+    "sim_hz": (lambda v: _number(v) and v > 0, "a number > 0 and a multiple of PhysicsConfig.control_hz"),
+    "integrator": (lambda v: v in INTEGRATORS, f"one of {INTEGRATORS}"),
+    "cone": (lambda v: v in CONES, f"one of {CONES}"),
+    "impratio": (lambda v: _number(v) and v >= 1, "a number >= 1"),
+    "noslip_iterations": (lambda v: _integer(v) and v >= 0, "an integer >= 0"),
+    "condim": (lambda v: _integer(v) and v in (1, 3, 4, 6), "one of 1, 3, 4, 6"),
+    "torsional_friction": (lambda v: _number(v) and v >= 0, "a number >= 0 (m)"),
+    "contact_margin": (lambda v: _number(v) and v >= 0, "a number >= 0 (m)"),
+    "force_margin": (lambda v: _number(v) and v >= 0, "a number >= 0 (m)"),
+    "solref": (lambda v: _numbers(v, 2) and v[0] > 0 and v[1] > 0,
+               "two numbers > 0: (time constant s, damping ratio)"),
+    "solimp": (_solimp, "five numbers (dmin, dmax, width, midpoint, power): dmin, dmax and midpoint in (0, 1), "
+                        "width > 0 m, power >= 1"),
+    "multiccd": (lambda v: isinstance(v, bool), "True or False"),
+    "drive_armature": (lambda v: isinstance(v, bool), "True or False"),
+    "iterations": (lambda v: _integer(v) and v >= 1, "an integer >= 1"),
+    "tolerance": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+}
 
 
 # --- hand models, built by MuJoCo from the installed files ------------------------------------------

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..engines import DEFAULT_ENGINE, get_engine
 from ..grasp import POSITION_LIMIT, Grasp, as_grasp
 from ..hands import HANDS, MAX_HANDS, HandSpec, get_hand
 from ..objects import N_POINTS, list_objects, load_asset
@@ -23,20 +24,6 @@ _TEXT = string.printable
 MAX_INSTRUCTION = 2048  # characters of `reset(options={"instruction": ...})`
 # What step() adds to info from mg_env.metrics: nothing, the grasp as placed, or also as closed.
 METRICS = (None, "placed", "closed")
-ENGINES = ("physx", "mujoco")
-
-
-def make_scene(engine: str, spec: HandSpec, physics: PhysicsConfig):
-    """The physics engine of the trial: SAPIEN's CPU PhysX (default) or MuJoCo (a second judge)."""
-    if engine == "physx":
-        from ..sim import GraspScene
-
-        return GraspScene(spec, physics)
-    if engine == "mujoco":
-        from ..engines.mujoco import MujocoScene
-
-        return MujocoScene(spec, physics)
-    raise ValueError(f"engine {engine!r} is not one of {ENGINES}")
 
 
 class MultiGraspEnv(gym.Env):
@@ -68,9 +55,11 @@ class MultiGraspEnv(gym.Env):
 
     ## Arguments
     `hand`, `objects` (ids) or `split` / `category`, `protocol` ("hold", "six_directions", "lift"),
-    `physics` (`PhysicsConfig` or dict of overrides), `engine` ("physx", "mujoco"), `strict`,
-    `render_mode` ("rgb_array"), `n_points`, `metrics` (None, "placed", "closed"), `record` (keep the
-    trial's poses in `env.unwrapped.last_trajectory`).
+    `physics` (`PhysicsConfig` or dict of overrides, shared by every engine), `engine` ("physx",
+    "mujoco": `mg_env.engines.ENGINES`), `engine_config` (the engine's own parameters, a dict of
+    overrides: `MujocoConfig` fields for "mujoco"; "physx" has none, all of its are in `physics`),
+    `strict`, `render_mode` ("rgb_array"), `n_points`, `metrics` (None, "placed", "closed"), `record`
+    (keep the trial's poses in `env.unwrapped.last_trajectory`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
@@ -87,8 +76,9 @@ class MultiGraspEnv(gym.Env):
         render_mode: str | None = None,
         n_points: int = N_POINTS,
         metrics: str | None = "placed",
-        engine: str = "physx",
+        engine: str = DEFAULT_ENGINE,
         record: bool = False,
+        engine_config: dict | None = None,
     ):
         self.spec_hand = get_hand(hand)
         if protocol not in PROTOCOLS:
@@ -97,8 +87,7 @@ class MultiGraspEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
         if metrics not in METRICS:
             raise ValueError(f"metrics {metrics!r} is not one of {METRICS}")
-        if engine not in ENGINES:
-            raise ValueError(f"engine {engine!r} is not one of {ENGINES}")
+        scene_class = get_engine(engine)
         self.protocol, self.strict, self.render_mode, self.n_points = protocol, strict, render_mode, n_points
         self.metrics, self.engine, self.record = metrics, engine, bool(record)
         self.physics = PhysicsConfig.make(physics)
@@ -125,7 +114,7 @@ class MultiGraspEnv(gym.Env):
             "object": spaces.Text(max_length=128, charset=_TEXT),
             "instruction": spaces.Text(min_length=0, max_length=MAX_INSTRUCTION, charset=_TEXT),
         })
-        self.sim = make_scene(engine, spec, self.physics)
+        self.sim = scene_class(spec, self.physics, engine_config)
         self.asset = None
         self.instruction = ""
         self._obs = None

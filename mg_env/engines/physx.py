@@ -15,9 +15,9 @@ import sapien
 from sapien import physx
 from scipy.spatial.transform import Rotation
 
-from .hands import HandSpec
-from .objects import Asset
-from .physics import PhysicsConfig
+from ..hands import HandSpec
+from ..objects import Asset
+from ..physics import PhysicsConfig
 
 # Hand shapes share bit 1 of collision group 2: PhysX then never collides them with each other
 # (self-collision off for every hand); they still collide with the object and the ground.
@@ -68,17 +68,23 @@ def _euler_xyz(R_bytes: bytes) -> np.ndarray:
 
 
 class GraspScene:
-    """One CPU PhysX scene holding one hand and one object: the PhysX engine of the trial protocols.
+    """One CPU PhysX scene holding one hand and one object: the default engine of the trial protocols.
 
-    It implements the engine interface that `mg_env.protocols` drives (documented there): teleports,
-    drive targets, `control_step(object_force)`, poses, contacts, state. The scene has no gravity:
-    the protocols apply every load, gravity included, as a force on the object. `reset()` rebuilds the
-    PhysX scene, so that a trial depends only on the grasp, the object and the parameters (PhysX keeps
-    contact and solver caches across teleports: equal grasps gave different drifts in one scene).
+    It implements the engine interface `mg_env.engines.Scene`: teleports, drive targets,
+    `control_step(object_force)`, poses, contacts, state. The scene has no gravity: the protocols
+    apply every load, gravity included, as a force on the object. `reset()` rebuilds the PhysX scene,
+    so that a trial depends only on the grasp, the object and the parameters (PhysX keeps contact and
+    solver caches across teleports: equal grasps gave different drifts in one scene).
+
+    Every PhysX parameter (rate, solver iterations, contact offsets, material) is in `PhysicsConfig`,
+    so `config` (the env's `engine_config`) must be empty.
     """
 
-    def __init__(self, spec: HandSpec, physics: PhysicsConfig):
-        self.spec, self.physics = spec, physics
+    def __init__(self, spec: HandSpec, physics: PhysicsConfig | dict | None = None, config: dict | None = None):
+        if config:
+            raise ValueError(f"engine 'physx' takes no engine_config, got {config!r}: its parameters "
+                             "(sim_hz, solver iterations, contact offsets, friction) are in physics=")
+        self.spec, self.physics = spec, PhysicsConfig.make(physics)
         self.asset: Asset | None = None
         self.n_steps = 0
         self._build()
