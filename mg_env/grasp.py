@@ -18,10 +18,16 @@ from .hands import HandSpec, get_hand
 POSITION_LIMIT = 0.5  # m, per axis
 # Axis-angle components: a rotation vector of norm <= pi reaches every rotation (the action space's range).
 ROTATION_LIMIT = np.pi + 1e-6  # rad, per component (float32 rounding of pi allowed)
+# How far a given rotation matrix may be from orthonormal: float32 matrices round-trip at ~1e-7.
+ROTATION_TOLERANCE = 1e-5
 
 
 def _real_array(value, field: str, flat: bool = True) -> np.ndarray:
     """`value` as float64, refusing what is not real numbers (strings, complex, objects) with TypeError."""
+    if np.ma.isMaskedArray(value):  # np.asarray would drop the mask and use the hidden values
+        if np.ma.getmaskarray(value).any():
+            raise ValueError(f"{field} has masked (missing) values at {np.flatnonzero(np.ma.getmaskarray(value)).tolist()}")
+        value = np.ma.getdata(value)
     try:
         arr = np.asarray(value)
     except Exception as e:  # ragged nested lists and the like
@@ -44,6 +50,16 @@ class Grasp:
         self.position = _real_array(self.position, "grasp.position")
         self.rotation = _real_array(self.rotation, "grasp.rotation")
         self.joints = _real_array(self.joints, "grasp.joints")
+
+    def __eq__(self, other: object) -> bool:
+        """Same hand and the same values (a plain dataclass `==` would compare arrays ambiguously)."""
+        if not isinstance(other, Grasp):
+            return NotImplemented
+        return self.hand == other.hand and all(
+            a.shape == b.shape and np.array_equal(a, b) for a, b in
+            ((self.position, other.position), (self.rotation, other.rotation), (self.joints, other.joints)))
+
+    __hash__ = None  # mutable arrays: not hashable
 
     @property
     def spec(self) -> HandSpec:
@@ -74,9 +90,14 @@ class Grasp:
 
     @classmethod
     def from_matrix(cls, hand: str | HandSpec, T, joints) -> "Grasp":
-        T = np.asarray(T, dtype=np.float64)
+        T = _real_array(T, "wrist pose matrix", flat=False)
         if T.shape != (4, 4):
             raise ValueError(f"wrist pose matrix must be 4x4, got shape {T.shape}")
+        R = T[:3, :3]
+        if not np.all(np.isfinite(T)) or np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE \
+                or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > ROTATION_TOLERANCE:
+            raise ValueError("wrist pose matrix must be a rigid transform: its 3x3 block a rotation (orthonormal, "
+                             f"det +1, to {ROTATION_TOLERANCE:g}) and its last row [0, 0, 0, 1]")
         return cls(get_hand(hand).name, T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec(), joints)
 
     # --- checking --------------------------------------------------------------------------

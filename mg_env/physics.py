@@ -15,6 +15,7 @@ six. Why, measured (docs/physics.md, "Choosing the default test"):
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, fields, replace
 
 GRAVITY = 9.81  # m/s^2; the protocols apply every load, gravity included, as a force on the object
@@ -85,12 +86,17 @@ class PhysicsConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise ValueError(f"physics.{f.name} must be a finite number, got {v!r}")
+            if f.type in (int, "int") and v != int(v):
+                raise ValueError(f"physics.{f.name} must be a whole number, got {v!r}")
+            object.__setattr__(self, f.name, int(v) if f.type in (int, "int") else float(v))  # numpy scalars too
             lo, lo_ok = _MIN.get(f.name, (0.0, False))
-            if v < lo or (v == lo and not lo_ok):
+            hi = _MAX.get(f.name, math.inf)
+            if v < lo or (v == lo and not lo_ok) or v > hi:
                 rel = ">=" if lo_ok else ">"
-                raise ValueError(f"physics.{f.name} must be {rel} {lo}, got {v!r}")
+                raise ValueError(f"physics.{f.name} must be {rel} {lo}" + (f" and <= {hi}" if hi < math.inf else "")
+                                 + f", got {v!r}")
         if self.control_hz > self.sim_hz:
             raise ValueError(f"physics.control_hz ({self.control_hz}) must be <= sim_hz ({self.sim_hz})")
         if self.rest_offset >= self.contact_offset:
@@ -131,4 +137,20 @@ _MIN = {
     "max_initial_penetration": (0.0, True), "object_height": (0.0, False), "pregrasp_distance": (0.0, True),
     "squeeze_amount": (0.0, True), "load_g": (0.0, True), "solver_position_iterations": (1, True),
     "solver_velocity_iterations": (0, True), "success_min_lift": (0.0, True), "lift_height": (0.0, True),
+}
+
+# Upper bounds, where a larger value hangs a trial or no longer means what the parameter says.
+_MAX = {
+    "sim_hz": 2000.0,  # a trial's cost grows with the rate: 2 kHz is ~8x the default (~1 s a trial); more hangs
+    "control_hz": 2000.0,
+    "solver_position_iterations": 255, "solver_velocity_iterations": 255,  # PhysX's own limit
+    "friction": 10.0, "restitution": 1.0,  # coefficients: > 10 is glue, > 1 creates energy
+    "contact_offset": 0.05, "rest_offset": 0.05, "touch_distance": 0.1,  # m; beyond, "touching" is not contact
+    "max_initial_penetration": 0.02,  # m: 2 cm inside the object is no grasp to judge
+    "object_height": 10.0, "pregrasp_distance": 0.5, "squeeze_amount": 1.0, "load_g": 20.0,
+    "load_max_drift": 0.5, "load_max_rotation": math.pi, "lift_height": 2.0, "success_min_lift": 2.0,
+    "success_max_drift": 0.5, "direction_max_drift": 0.5,
+    # phases: a trial of many seconds is a different test (and a slow one)
+    "approach_time": 5.0, "close_time": 5.0, "squeeze_time": 5.0, "load_time": 5.0, "lift_time": 5.0,
+    "hold_time": 5.0, "direction_time": 5.0,
 }

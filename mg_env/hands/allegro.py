@@ -10,11 +10,15 @@ def _finger(first: int) -> tuple[str, ...]:
     return tuple(f"link_{i}.0" for i in range(first, first + 4)) + (f"link_{first + 3}.0_tip",)
 
 
+def _load():  # a module function, not a lambda: a HandSpec (and what holds one) pickles
+    return load_urdf(package_dir("mani_skill") / _URDF)
+
+
 ALLEGRO = HandSpec(
     name="allegro",
     title="Allegro Hand",
     model=f"mani-skill: {_URDF}",
-    load_tree=lambda: load_urdf(package_dir("mani_skill") / _URDF),
+    load_tree=_load,
     joint_names=tuple(_J),
     # index, middle, ring: [abduction, 3 x flexion]; thumb: [opposition, abduction-ish, 2 x flexion]
     open_pose=(0.0, 0.0, 0.0, 0.0) * 3 + (0.3, 0.0, 0.0, 0.0),

@@ -9,11 +9,16 @@ from .spec import DriveGains, HandSpec, SynthesisHints, package_dir
 
 _URDF = "assets/robots/panda/panda_v2_gripper.urdf"
 
+
+def _load():  # a module function, not a lambda: a HandSpec (and what holds one) pickles
+    return load_urdf(package_dir("mani_skill") / _URDF).subtree("panda_hand")
+
+
 PANDA = HandSpec(
     name="panda",
     title="Panda gripper",
     model=f"mani-skill: {_URDF}",
-    load_tree=lambda: load_urdf(package_dir("mani_skill") / _URDF).subtree("panda_hand"),
+    load_tree=_load,
     joint_names=("width",),
     open_pose=(0.08,),
     squeeze=(-0.1,),  # x squeeze_amount: closes 1.5 cm of width past the grasp (about 15 N per finger)
