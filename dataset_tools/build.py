@@ -210,14 +210,14 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     from mg_env.objects import load_asset
     from mg_env.datasets.conversations import make_conversations
     from mg_env.cache import atomic_write_bytes, atomic_write_json
-    from mg_env.datasets import MANIFEST, grasp_bounds, read_rows, write_manifest, write_parquet
+    from mg_env.datasets import MANIFEST, grasp_bounds, object_geometry, write_manifest, write_parquet
 
-    (out / MANIFEST).unlink(missing_ok=True)  # from here until the new one, the folder is unfinished
     rows, shard_stats = [], []
-    for o in objects:
+    for o in objects:  # read everything first: a shard that cannot be read leaves the old dataset loadable
         for h in hands:
             rows += shard_rows(out, o, h)
             shard_stats.append(json.loads(shard_path(out, o, h, ".json").read_text()))
+    (out / MANIFEST).unlink(missing_ok=True)  # from here until the new one, the folder is unfinished
     parts = {o: list(load_asset(o).part_names) for o in objects}
     convs = make_conversations(rows, parts, seed=seed, rewrite=rewrite)
     write_parquet(out / "grasps.parquet", rows)
@@ -258,7 +258,8 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     conv_source = "regenerable" if rewrite is None else "rewritten"  # may grasps + seed reproduce them?
     write_manifest(out, build={**(request or {"hands": hands, "objects": objects, "seed": seed}),
                                "conversations": conv_source},
-                   counts={"grasps": len(rows), "conversations": len(convs), "shards": len(shard_stats)})
+                   counts={"grasps": len(rows), "conversations": len(convs), "shards": len(shard_stats)},
+                   geometry=object_geometry(objects))
     return stats
 
 
@@ -358,6 +359,48 @@ def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:
     return diffs, stale
 
 
+def _unusable_shards(out: Path, request: dict) -> dict[str, str]:
+    """{shard name: why} for finished shards the dataset must not be made from: rows that cannot be
+    read or do not number the shard's n_kept, or parameters / seed of another build (a foreign shard)."""
+    bad = {}
+    for o in request["objects"]:
+        for h in request["hands"]:
+            name = shard_name(o, h)
+            try:
+                s = json.loads(shard_path(out, o, h, ".json").read_text())
+                if (s["k"], s["seed"], s["params"]) != (request["grasps_per_object"], shard_seed(request["seed"], o, h),
+                                                         request["params"]):
+                    bad[name] = f"{name}: built with other parameters or seed"
+                    continue
+                shard_rows(out, o, h)
+            except Exception as e:  # a torn or flipped file: pyarrow / json raise many kinds
+                bad[name] = f"{name}: {type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''}"
+    return bad
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool worker initializer: a worker must not outlive a killed build and keep writing shards into a
+    folder another build now holds (Linux: the kernel sends SIGKILL when the parent dies; elsewhere a
+    watcher thread exits when the parent is gone)."""
+    import ctypes
+    import signal
+    import threading
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=None, params=None,
           progress=True, rewrite=None, reannotate_shards=False, force=False) -> dict | None:
     """Build (or resume) the dataset in `out`; returns its stats, or None while shards are missing."""
@@ -382,6 +425,17 @@ def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=N
         atomic_write_json(out / BUILD_FILE, request)
         if not _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, progress, tqdm):
             return None
+        bad = _unusable_shards(out, request)
+        if bad:  # corrupted, or written by a build that was killed while this one started: redo them
+            print(f"rebuilding {len(bad)} unusable shard(s): {'; '.join(bad.values())}", file=sys.stderr)
+            for name in bad:
+                for ext in (".json", ".parquet"):
+                    (out / "shards" / (name + ext)).unlink(missing_ok=True)
+            if not _run(hands, objects, k, out, seed, workers, use_ray, None, params, progress, tqdm):
+                return None
+            still = _unusable_shards(out, request)
+            if still:
+                raise BuildError(f"shards still unusable after a rebuild: {'; '.join(still.values())}")
         if reannotate_shards:
             print(f"re-annotated {reannotate(out)} grasps", file=sys.stderr)
         return finalize(out, objects, hands, seed, rewrite=rewrite, request=request)
@@ -438,7 +492,8 @@ def _run_pool(fn, args: list[tuple], workers: int, done, tqdm) -> None:
     for attempt in range(POOL_RESTARTS + 1):
         pending = [a for a in args if not shard_path(a[4], a[0], a[1], ".json").exists()]
         try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
                 for f in as_completed([ex.submit(fn, *a) for a in pending]):
                     done(f.result())
             return
