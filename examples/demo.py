@@ -15,9 +15,9 @@ from pathlib import Path
 import gymnasium as gym
 
 import mg_env
-from mg_env.animation import save_trial_gif
 from mg_env.reference_grasps import SPOILERS, good_grasps, open_hand, panda_top_down
-from mg_env.viz import save_grasp_png
+from mg_env.vis.animation import save_trial_gif
+from mg_env.vis.plots import save_grasp_png
 
 
 def trials():

@@ -13,7 +13,7 @@ if ! ldconfig -p | grep -q "libusb-1.0.so.0" || ! ldconfig -p | grep -q "libgomp
   fi
 fi
 
-# Shaded pictures (mg_env.render: moderngl on Mesa's EGL + llvmpipe, no GPU or display needed) and
+# Shaded pictures (mg_env.vis.render: moderngl on Mesa's EGL + llvmpipe, no GPU or display needed) and
 # the viewer's browser test (Debian's Chromium, tests/test_viewer.py); nothing when already there.
 pics=()
 ldconfig -p | grep "libEGL_mesa.so.0" >/dev/null || pics+=(libegl1 libegl-mesa0 libgl1-mesa-dri)

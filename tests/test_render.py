@@ -1,4 +1,4 @@
-"""Shaded renders (mg_env.render), the matplotlib fallback, env.render() and trial animations."""
+"""Shaded renders (mg_env.vis.render), the matplotlib fallback, env.render() and trial animations."""
 import inspect
 import warnings
 
@@ -7,12 +7,12 @@ import pytest
 from PIL import Image
 
 import mg_env
-from mg_env import render as R
-from mg_env import viz
-from mg_env.animation import pick_frames, render_trial, save_trial_gif
 from mg_env.metrics import contact_record
 from mg_env.objects import load_asset
 from mg_env.reference_grasps import far_away, good_grasps
+from mg_env.vis import plots
+from mg_env.vis import render as R
+from mg_env.vis.animation import pick_frames, render_trial, save_trial_gif
 
 needs_gl = pytest.mark.skipif(not R.available(), reason="no OpenGL context (moderngl + Mesa EGL): "
                               "run scripts/setup.sh (apt libegl1 libgl1-mesa-dri, pip moderngl)")
@@ -85,7 +85,7 @@ def test_render_poses_are_the_simulation_poses():
 @needs_gl
 def test_save_grasp_png_writes_three_shaded_views(tmp_path):
     spec, g, asset = reference("shadow")
-    p = viz.save_grasp_png(spec, g, None, tmp_path / "g.png", title="Shadow", asset=asset)
+    p = plots.save_grasp_png(spec, g, None, tmp_path / "g.png", title="Shadow", asset=asset)
     im = np.asarray(Image.open(p))
     assert im.shape[1] == 3 * im.shape[0]
     assert colour_pixels(im, R.PART_RGB[0]) > 500
@@ -93,14 +93,14 @@ def test_save_grasp_png_writes_three_shaded_views(tmp_path):
 
 def test_matplotlib_fallback_warns_once(monkeypatch, tmp_path):
     monkeypatch.setenv("MG_ENV_RENDERER", "matplotlib")
-    monkeypatch.setattr(viz, "_warned", False)
+    monkeypatch.setattr(plots, "_warned", False)
     spec, g, asset = reference("panda")
     with pytest.warns(RuntimeWarning, match="no shaded renderer"):
-        img = viz.render_grasp_rgb(spec, g, asset.point_cloud(2048).points, asset=asset)
+        img = plots.render_grasp_rgb(spec, g, asset.point_cloud(2048).points, asset=asset)
     assert img.ndim == 3 and img.shape[2] == 3
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a second picture does not warn again
-        p = viz.save_grasp_png(spec, g, asset.point_cloud(2048).points, tmp_path / "m.png", asset=asset)
+        p = plots.save_grasp_png(spec, g, asset.point_cloud(2048).points, tmp_path / "m.png", asset=asset)
     assert p.exists()
 
 

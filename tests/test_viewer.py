@@ -12,8 +12,8 @@ import pytest
 from PIL import Image
 
 from mg_env.reference_grasps import far_away, good_grasps
-from mg_env.viewer import build_site, load_entries
-from mg_env.viewer.__main__ import main as viewer_main
+from mg_env.vis.viewer import build_site, load_entries
+from mg_env.vis.viewer.__main__ import main as viewer_main
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 # Launch flags: headless, no sandbox (root in CI), software WebGL opted in explicitly (Chromium no

@@ -196,7 +196,7 @@ class MultiGraspEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from ..viz import render_grasp_rgb
+        from ..vis.plots import render_grasp_rgb
 
         grasp = self._last
         return render_grasp_rgb(self.spec_hand, grasp, self._obs["points"] if self._obs else None, asset=self.asset)

@@ -8,7 +8,7 @@
 
 A trajectory is what the env records at its control rate: a list of frames
 `{"t": seconds, "phase": str, "object": 4x4 world pose, "links": {link name: 4x4 world pose}}`.
-Each picture is a shaded render (mg_env.render) of those poses, with the contacts of that moment,
+Each picture is a shaded render (mg_env.vis.render) of those poses, with the contacts of that moment,
 seen from one fixed camera that frames the hand and the object while the object stays near where
 it started (`camera_bounds`): a lift stays in the picture, an object pulled or knocked far away
 leaves it, the way it left the hand.
@@ -21,7 +21,7 @@ import numpy as np
 from PIL import Image
 
 from . import render as R
-from .hands import HandSpec
+from ..hands import HandSpec
 
 MAX_FRAMES = 60  # pictures per animation (frames are picked evenly in time): ~4 s at 15 fps
 FPS = 15

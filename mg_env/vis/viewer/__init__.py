@@ -1,13 +1,13 @@
 """Grasp viewer: a static, offline HTML site of a dataset's grasps or an evaluation's records.
 
-    python -m mg_env.viewer DATASET_OR_RESULTS [MORE ...] --out site/
+    python -m mg_env.vis.viewer DATASET_OR_RESULTS [MORE ...] --out site/
 
 Opens from disk with no network (plotly.js ships in the folder). A gallery per object and hand
 (shaded thumbnails) with filters (source, hand, category, success, instruction level); each grasp
 has its own page: an interactive 3D view (plotly mesh3d: rotate, zoom) of the hand's collision
 geometry and the object's parts with the contacts, three shaded views, the instruction or
 conversation, the contact text, metrics, success and the reason of a failure.
-Sources and the minimal record format: mg_env/viewer/entries.py.
+Sources and the minimal record format: mg_env/vis/viewer/entries.py.
 """
 from __future__ import annotations
 

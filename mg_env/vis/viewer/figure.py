@@ -1,5 +1,5 @@
 """Plotly traces (plain JSON, drawn by plotly.js in the page) of a grasp: the same geometry and
-colours as the shaded renders (mg_env.render), so the interactive view and the pictures agree.
+colours as the shaded renders (mg_env.vis.render), so the interactive view and the pictures agree.
 
 - object: one `mesh3d` per part present on the mesh;
 - hand: one `mesh3d` per finger (and the palm), the collision geoms of its links merged;
@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from .. import render as R
-from ..hands import HandSpec
+from ...hands import HandSpec
 
 DECIMALS = 4  # 0.1 mm: below what the eye sees at hand scale, keeps pages small
 LIGHTING = {"ambient": 0.45, "diffuse": 0.7, "specular": 0.15, "roughness": 0.6, "fresnel": 0.1}
@@ -42,7 +42,7 @@ def object_traces(asset) -> list[dict]:
         if len(sel) == 0:
             continue
         sub = asset.mesh.submesh([sel], append=True)
-        out.append(mesh_trace(sub, name.replace("_", " "), R.PART_RGB[i % len(R.PART_RGB)], "object"))
+        out.append(mesh_trace(sub, name.replace("_", " "), R.part_colour(i), "object"))
     return out
 
 
@@ -64,7 +64,7 @@ def contact_traces(spec: HandSpec, link_poses: dict[str, np.ndarray], asset) -> 
         p = np.round(pts[np.asarray(fingers) == f], DECIMALS)
         out.append({"type": "scatter3d", "mode": "markers", "name": f"{f} contact", "legendgroup": "contacts",
                     "x": p[:, 0].tolist(), "y": p[:, 1].tolist(), "z": p[:, 2].tolist(),
-                    "marker": {"size": 4, "color": R.FINGER_RGB.get(f, "#000000")}, "hoverinfo": "name"})
+                    "marker": {"size": 4, "color": R.finger_colour(f)}, "hoverinfo": "name"})
     return out
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..hands import get_hand
+from ...hands import get_hand
 
 # Numbers of a record shown in the metrics table, in this order, when present.
 METRIC_KEYS = ("cd_cm", "pen_cm", "penetration_cm", "q1", "lift_height", "drift", "max_penetration", "energy",

@@ -13,7 +13,8 @@ What is drawn is what the simulation sees:
 - contacts: the hand surface points within `mg_env.metrics.CONTACT_EPS` of the object (the
   points `mg_env.metrics` counts as contacts), as small spheres coloured by finger.
 
-Coordinates are the object frame (+z up) unless poses say otherwise.
+Coordinates are the object frame (+z up) unless poses say otherwise. The colour tables here are
+the only ones: the matplotlib pictures (plots.py, objects.py) and the viewer's 3D view use them too.
 """
 from __future__ import annotations
 
@@ -26,13 +27,13 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
-from .hands import HandSpec
-from .hands.kinematics import Geom
-from .hands.surface import geom_mesh, hand_points
+from ..hands import HandSpec
+from ..hands.kinematics import Geom
+from ..hands.surface import geom_mesh, hand_points
 
 FINGER_RGB = {"thumb": "#d62728", "index": "#ff7f0e", "middle": "#2ca02c", "ring": "#1f77b4",
               "little": "#9467bd", "left": "#ff7f0e", "right": "#2ca02c", "palm": "#505050",
-              "other": "#7f7f7f"}  # matplotlib's tab10, as in mg_env.viz
+              "other": "#7f7f7f"}  # matplotlib's tab10
 # Pastel part colours, so that saturated contact markers stand out on them.
 PART_RGB = ("#a1c9f4", "#ffb482", "#8de5a1", "#ff9f9b", "#d0bbff", "#debb9b", "#fab0e4", "#cfcfcf")
 HAND_RGB = "#8d939a"  # brushed-metal grey
@@ -55,6 +56,7 @@ class RendererUnavailable(RuntimeError):
 
 
 def rgb(colour: str | tuple) -> np.ndarray:
+    """A "#rrggbb" string (or an RGB tuple in 0..1) as three float32 values in 0..1."""
     if isinstance(colour, str):
         return np.array([int(colour[i:i + 2], 16) / 255 for i in (1, 3, 5)], dtype=np.float32)
     return np.asarray(colour, dtype=np.float32)[:3]
@@ -114,12 +116,17 @@ def _visual_mesh(g: Geom) -> trimesh.Trimesh:
     return hit[1]
 
 
+def finger_colour(finger: str) -> str:
+    """The finger's colour; black for a finger name the table does not know (a registered hand's)."""
+    return FINGER_RGB.get(finger, "#000000")
+
+
 def link_colour(spec: HandSpec, link: str) -> np.ndarray:
     """Grey, tinted towards the link's finger colour (so fingers can be told apart by eye)."""
     finger = spec.finger_of_link(link)
     if finger in ("palm", "other"):
         return rgb(HAND_RGB)
-    return (1 - FINGER_TINT) * rgb(HAND_RGB) + FINGER_TINT * rgb(FINGER_RGB[finger])
+    return (1 - FINGER_TINT) * rgb(HAND_RGB) + FINGER_TINT * rgb(finger_colour(finger))
 
 
 def hand_link_meshes(spec: HandSpec, link_poses: dict[str, np.ndarray]) -> list[tuple[str, trimesh.Trimesh]]:
@@ -141,23 +148,45 @@ def add_hand(scene: Scene, spec: HandSpec, link_poses: dict[str, np.ndarray]) ->
     return len(meshes)
 
 
+def part_colour(part: int) -> str:
+    """The colour of part number `part` (the table repeats past its end)."""
+    return PART_RGB[part % len(PART_RGB)]
+
+
+def face_colours(face_parts: np.ndarray) -> np.ndarray:
+    """(F, 3) colours in 0..1: each face in its part's colour."""
+    palette = np.stack([rgb(c) for c in PART_RGB])
+    return palette[np.asarray(face_parts) % len(PART_RGB)]
+
+
 def add_object(scene: Scene, asset, pose: np.ndarray | None = None) -> None:
     """The object's mesh, faces coloured by part; parts named in the legend."""
-    palette = np.stack([rgb(c) for c in PART_RGB])
-    scene.add(asset.mesh, palette[np.asarray(asset.face_parts) % len(PART_RGB)], pose)
+    scene.add(asset.mesh, face_colours(asset.face_parts), pose)
     for i, name in enumerate(asset.part_names):
         if np.any(np.asarray(asset.face_parts) == i):
-            scene.legend[name.replace("_", " ")] = PART_RGB[i % len(PART_RGB)]
+            scene.legend[name.replace("_", " ")] = part_colour(i)
+
+
+def _copies(mesh: trimesh.Trimesh, centres: np.ndarray) -> trimesh.Trimesh:
+    """One mesh of copies of `mesh`, one centred at each point (markers drawn in one go)."""
+    verts = (mesh.vertices[None] + np.asarray(centres)[:, None]).reshape(-1, 3)
+    faces = (mesh.faces[None] + len(mesh.vertices) * np.arange(len(centres))[:, None, None]).reshape(-1, 3)
+    return trimesh.Trimesh(verts, faces, process=False)
 
 
 def add_points(scene: Scene, points: np.ndarray, colour=POINTS_RGB, radius: float = 0.0012,
                max_points: int = 3000) -> None:
     """A point cloud as small octahedra (when no mesh is at hand, e.g. an observation's points)."""
     p = np.asarray(points, dtype=np.float64)[:: max(1, len(points) // max_points)]
-    octa = trimesh.creation.icosphere(subdivisions=0, radius=radius)
-    verts = (octa.vertices[None] + p[:, None]).reshape(-1, 3)
-    faces = (octa.faces[None] + len(octa.vertices) * np.arange(len(p))[:, None, None]).reshape(-1, 3)
-    scene.add(trimesh.Trimesh(verts, faces, process=False), rgb(colour))
+    scene.add(_copies(trimesh.creation.icosphere(subdivisions=0, radius=radius), p), rgb(colour))
+
+
+def hand_cloud(spec: HandSpec, link_poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The hand's surface points at `link_poses` (those mg_env.metrics tests for contact) and the
+    finger of each point."""
+    hp = hand_points(spec)
+    link_fingers = np.array([spec.finger_of_link(n) for n in hp.link_names])
+    return hp.posed(link_poses), link_fingers[hp.link_index]
 
 
 def contact_points(spec: HandSpec, link_poses: dict[str, np.ndarray], asset,
@@ -166,30 +195,29 @@ def contact_points(spec: HandSpec, link_poses: dict[str, np.ndarray], asset,
 
     Points are in the frame of `link_poses`; `object_pose` is the object's pose in that frame.
     """
-    from .metrics import CONTACT_EPS, object_query
+    from ..metrics import CONTACT_EPS, object_query
 
-    hp = hand_points(spec)
-    world = hp.posed(link_poses)
+    world, fingers = hand_cloud(spec, link_poses)
+    link_index = hand_points(spec).link_index
     T = np.eye(4) if object_pose is None else np.asarray(object_pose, dtype=np.float64)
     local = (world - T[:3, 3]) @ T[:3, :3]
     sd = object_query(asset).signed_distance(local)
     hit = np.flatnonzero(sd < CONTACT_EPS)
     keep = []
-    for k in np.unique(hp.link_index[hit]):  # evenly subsample each link's contact patch
-        idx = hit[hp.link_index[hit] == k]
+    for k in np.unique(link_index[hit]):  # evenly subsample each link's contact patch
+        idx = hit[link_index[hit] == k]
         keep.extend(idx[np.linspace(0, len(idx) - 1, min(len(idx), MAX_MARKERS_PER_LINK)).astype(int)])
     keep = np.asarray(keep, dtype=int)
-    return world[keep], [spec.finger_of_link(hp.link_names[hp.link_index[i]]) for i in keep]
+    return world[keep], fingers[keep].tolist()
 
 
 def add_contacts(scene: Scene, points: np.ndarray, fingers: list[str]) -> None:
+    """A small sphere per contact point, coloured by finger; each touching finger in the legend."""
     ball = trimesh.creation.icosphere(subdivisions=1, radius=CONTACT_MARKER_M)
     for f in dict.fromkeys(fingers):
         sel = np.asarray(points)[np.asarray(fingers) == f]
-        verts = (ball.vertices[None] + sel[:, None]).reshape(-1, 3)
-        faces = (ball.faces[None] + len(ball.vertices) * np.arange(len(sel))[:, None, None]).reshape(-1, 3)
-        scene.add(trimesh.Trimesh(verts, faces, process=False), rgb(FINGER_RGB.get(f, "#000000")), marker=True)
-        scene.legend[f"{f} contact"] = FINGER_RGB.get(f, "#000000")
+        scene.add(_copies(ball, sel), rgb(finger_colour(f)), marker=True)
+        scene.legend[f"{f} contact"] = finger_colour(f)
 
 
 def grasp_scene(spec: HandSpec, grasp=None, asset=None, points: np.ndarray | None = None,

@@ -1,10 +1,11 @@
 """Headless pictures of a grasp: `save_grasp_png` and `render_grasp_rgb` (what `env.render()` returns).
 
-Both draw shaded renders (mg_env.render: the hand's geometry and the object's mesh, parts
+Both draw shaded renders (mg_env.vis.render: the hand's geometry and the object's mesh, parts
 coloured, contacts marked by finger) when an OpenGL context can be made, and otherwise fall back,
 with a one-line warning, to the matplotlib picture below: hand surface points coloured by finger
-over the object cloud. Figures are drawn on matplotlib's Agg canvas directly (no pyplot, no global
-backend change), so they need no display and leave notebooks' inline backend alone.
+over the object cloud, in the renders' colours. Figures are drawn on matplotlib's Agg canvas
+directly (no pyplot, no global backend change), so they need no display and leave notebooks'
+inline backend alone.
 """
 from __future__ import annotations
 
@@ -15,26 +16,24 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .grasp import Grasp
-from .hands import HandSpec
-from .hands.surface import hand_points
+from ..grasp import Grasp
+from ..hands import HandSpec
+from . import render as R
 
 
 def new_figure(figsize=(5, 5), dpi=100) -> Figure:
+    """A figure on its own Agg canvas (no pyplot state, no display)."""
     fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
     return fig
 
-FINGER_COLOURS = {"thumb": "tab:red", "index": "tab:orange", "middle": "tab:green", "ring": "tab:blue",
-                  "little": "tab:purple", "left": "tab:orange", "right": "tab:green", "palm": "dimgray",
-                  "other": "silver"}
 
-
-def hand_cloud(spec: HandSpec, grasp: Grasp) -> tuple[np.ndarray, list[str]]:
-    """Hand surface points in the object frame, and the finger of each point."""
-    hp = hand_points(spec)
-    fingers = [spec.finger_of_link(hp.link_names[i]) for i in hp.link_index]
-    return hp.posed(spec.link_poses(grasp.to_matrix(), grasp.joints)), fingers
+def set_cube_limits(ax, lo: np.ndarray, hi: np.ndarray) -> None:
+    """The same scale on the three axes of a 3D axis: the cube around the box lo..hi."""
+    c, r = (hi + lo) / 2, (hi - lo).max() / 2 + 1e-3
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
 
 
 def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, title: str = "",
@@ -48,21 +47,17 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
     if points is not None:
         step = max(1, len(points) // max_object_points)
         p = np.asarray(points)[::step]
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.5, c="silver", alpha=0.5, label="object")
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=0.5, c=R.POINTS_RGB, alpha=0.5, label="object")
         cloud.append(p)
     if grasp is not None:
-        h, fingers = hand_cloud(spec, grasp)
-        fingers = np.array(fingers)
+        h, fingers = R.hand_cloud(spec, spec.link_poses(grasp.to_matrix(), grasp.joints))
         for f in dict.fromkeys(fingers):
             sel = fingers == f
-            ax.scatter(h[sel, 0], h[sel, 1], h[sel, 2], s=1.5, c=FINGER_COLOURS.get(f, "k"), label=f)
+            ax.scatter(h[sel, 0], h[sel, 1], h[sel, 2], s=1.5, c=R.finger_colour(f), label=f)
         cloud.append(h)
     if cloud:
         allp = np.concatenate(cloud)
-        c, r = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-3
-        ax.set_xlim(c[0] - r, c[0] + r)
-        ax.set_ylim(c[1] - r, c[1] + r)
-        ax.set_zlim(c[2] - r, c[2] + r)
+        set_cube_limits(ax, allp.min(0), allp.max(0))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -71,26 +66,24 @@ def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, t
     return fig if fig is not None else ax.figure
 
 
-VIEWS = ((20, -60), (85, -90))  # (elevation, azimuth): an oblique view and a top view
+VIEWS = (R.VIEWS[0], R.VIEWS[2])  # the fallback's two views: the renders' front and top
 
 
 _warned = False
 
 
-def _shaded():
-    """mg_env.render when it can draw here, else None (warns once per process)."""
+def _shaded() -> bool:
+    """Whether mg_env.vis.render can draw here (warns once per process when it cannot)."""
     global _warned
-    from . import render
-
     try:
-        render.gl()
-        return render
-    except render.RendererUnavailable as e:
+        R.gl()
+        return True
+    except R.RendererUnavailable as e:
         if not _warned:
-            warnings.warn(f"mg_env.viz: no shaded renderer ({e}); drawing matplotlib point pictures instead",
+            warnings.warn(f"mg_env.vis.plots: no shaded renderer ({e}); drawing matplotlib point pictures instead",
                           RuntimeWarning, stacklevel=3)
             _warned = True
-        return None
+        return False
 
 
 def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
@@ -98,8 +91,7 @@ def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | Non
     """Three shaded views of the grasp side by side (object mesh when `asset` is given, else the
     points), as a PNG; two matplotlib views when no renderer is available."""
     path = Path(path)
-    R = _shaded()
-    if R is not None:
+    if _shaded():
         scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
         wrist = grasp.to_matrix() if grasp is not None else None
         R.save_png(R.render_views(scene, R.views_for(spec, wrist), title=title), path)
@@ -111,7 +103,7 @@ def save_grasp_png_matplotlib(spec: HandSpec, grasp: Grasp | None, points: np.nd
                               path: str | Path, title: str = "") -> Path:
     """Two views of the grasp side by side, as a PNG (points, matplotlib)."""
     fig = new_figure(figsize=(10, 5))
-    for k, (elev, azim) in enumerate(VIEWS):
+    for k, (_, elev, azim) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), k + 1, projection="3d")
         plot_grasp(spec, grasp, points, f"{title} (elev {elev}, azim {azim})", ax=ax)
         ax.view_init(elev=elev, azim=azim)
@@ -126,8 +118,7 @@ def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | N
     """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns): one shaded
     front view (with title and legend unless `labels=False`), or the matplotlib picture when no
     renderer is available."""
-    R = _shaded()
-    if R is not None:
+    if _shaded():
         scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
         _, elev, azim = R.views_for(spec, grasp.to_matrix() if grasp is not None else None)[0]
         img = R.render_view(scene, elev, azim, size)

@@ -23,10 +23,10 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from .. import viz
-from ..grasp import Grasp
-from ..hands import get_hand
-from ..objects import load_asset
+from .. import plots
+from ...grasp import Grasp
+from ...hands import get_hand
+from ...objects import load_asset
 from . import figure
 from .entries import Entry
 
@@ -166,12 +166,12 @@ def write_pictures(e: Entry, asset, img_dir: Path) -> None:
     spec = get_hand(e.hand)
     g = Grasp.from_vector(spec, e.grasp)
     name = page_name(e)
-    rgb = viz.render_grasp_rgb(spec, g, None, asset=asset, size=THUMB, labels=False)
+    rgb = plots.render_grasp_rgb(spec, g, None, asset=asset, size=THUMB, labels=False)
     im = Image.fromarray(rgb)
     if im.size != THUMB:  # the matplotlib fallback has its own size
         im.thumbnail(THUMB)
     im.save(img_dir / f"{name}_thumb.png")
-    viz.save_grasp_png(spec, g, None, img_dir / f"{name}_views.png",
+    plots.save_grasp_png(spec, g, None, img_dir / f"{name}_views.png",
                        title=f"{spec.title} on {e.object_id}", asset=asset)
 
 
@@ -179,7 +179,7 @@ def write_animation(e: Entry, asset, img_dir: Path, envs: dict) -> str:
     """Re-simulate the grasp (default protocol, recorded) and write <name>_trial.gif; returns the
     re-simulated outcome in words (it may differ from the record's when the protocol differs)."""
     from ..animation import save_trial_gif
-    from ..envs.grasp_env import MultiGraspEnv
+    from ...envs.grasp_env import MultiGraspEnv
 
     if e.hand not in envs:
         envs[e.hand] = MultiGraspEnv(hand=e.hand, objects=[e.object_id], record=True, metrics=None)
@@ -327,7 +327,7 @@ def write_site(entries: list[Entry], out: str | Path, sources: list[str], progre
         asset = load_asset(e.object_id)
         e.category = e.category or asset.category
         if not e.contact_text:
-            from ..metrics import contact_record, contact_text_detailed
+            from ...metrics import contact_record, contact_text_detailed
 
             e.contact_text = contact_text_detailed(contact_record(e.hand, e.grasp, asset))
         if e.object_id not in n_obj_meshes:
