@@ -10,9 +10,11 @@ Layout of a dataset folder:
 - bounds.json: per hand, per grasp dimension, lower / upper over the train split (for binning).
 - stats.json, README.md: counts (Table-1 style) and acceptance rates per hand.
 - build.json: the build parameters, written first (marks the folder as a dataset of this tool).
-- manifest.json: written LAST by the build: the build parameters, counts and the sha256 of every
-  file above. `load_dataset` checks it, so a build killed during the final merge (or a file
-  edited since) is refused instead of loading as a smaller dataset.
+- manifest.json: written LAST by the build: the build parameters, counts, the sha256 of every
+  file above and the geometry digest of every object (`Asset.geometry`: the mesh and collision
+  model its grasps were judged with). `load_dataset` checks it, so a build killed during the final
+  merge (or a file edited since) is refused instead of loading as a smaller dataset, and it warns,
+  naming the objects, when this machine's geometry is not the one the labels were made with.
 """
 from __future__ import annotations
 
@@ -158,11 +160,47 @@ def file_digest(path: Path) -> dict:
     return {"sha256": h.hexdigest(), "bytes": Path(path).stat().st_size}
 
 
-def write_manifest(root: Path, build: dict, counts: dict) -> dict:
-    """The finished marker: build parameters, counts, checksums of DATASET_FILES. Write it last."""
+class GeometryWarning(UserWarning):
+    """A dataset's labels were made with other object geometry than this machine loads."""
+
+
+def object_geometry(objects: list[str]) -> dict[str, str]:
+    """{object_id: Asset.geometry} as this machine loads the objects."""
+    from mg_env.objects import load_asset
+
+    return {o: load_asset(o).geometry for o in sorted(objects)}
+
+
+def check_geometry(root: Path, manifest: dict) -> list[str]:
+    """The objects whose geometry here differs from the manifest's (or all of them, for a dataset
+    built before geometry was recorded); warns once naming them. Unknown objects count as differing."""
+    recorded = manifest.get("geometry")
+    objects = manifest.get("build", {}).get("objects") or []
+    if recorded is None:
+        if objects:
+            warnings.warn(f"{root}: built before object geometry was recorded: its {len(objects)} objects' verdicts "
+                          "were made with one machine's collision models and may not reproduce here "
+                          "(re-judge it: python -m dataset_tools.rejudge)", GeometryWarning, stacklevel=3)
+        return list(objects)
+    from mg_env.objects import list_objects
+
+    known = set(list_objects())
+    here = object_geometry([o for o in recorded if o in known])
+    differ = sorted(o for o, g in recorded.items() if here.get(o) != g)
+    if differ:
+        warnings.warn(f"{root}: {len(differ)} of {len(recorded)} objects have other geometry here than the labels "
+                      f"were made with ({', '.join(differ[:8])}{', ...' if len(differ) > 8 else ''}): their "
+                      "verdicts may not reproduce (an object re-imported, or re-pinned)", GeometryWarning, stacklevel=3)
+    return differ
+
+
+def write_manifest(root: Path, build: dict, counts: dict, geometry: dict[str, str] | None = None) -> dict:
+    """The finished marker: build parameters, counts, checksums of DATASET_FILES and the objects'
+    geometry digests (`object_geometry`). Write it last."""
     root = Path(root)
     doc = {"format": MANIFEST_FORMAT, "build": build, "counts": counts,
-           "files": {name: file_digest(root / name) for name in DATASET_FILES}}
+           "files": {name: file_digest(root / name) for name in DATASET_FILES},
+           **({"geometry": geometry} if geometry is not None else {})}
     atomic_write_bytes(root / MANIFEST, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     return doc
 
@@ -257,6 +295,8 @@ def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspData
                         f"python -m dataset_tools.build --out {root} and the parameters of its build.json")
         raise FileNotFoundError(f"{root} has no grasps.parquet: not a finished dataset{progress or ' (run dataset_tools.build)'}")
     manifest = check_manifest(root)
+    if manifest:
+        check_geometry(root, manifest)
     grasps = []
     for r in read_rows(root / "grasps.parquet"):
         r["vector"] = np.asarray(r.pop("grasp"), dtype=np.float64)

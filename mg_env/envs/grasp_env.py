@@ -26,6 +26,9 @@ MAX_INSTRUCTION = 2048  # characters of `reset(options={"instruction": ...})`
 METRICS = (None, "placed", "closed")
 
 
+MAX_POINTS = 65536  # observed points per cloud: 8x the default; more only costs memory and sampling time
+
+
 class MultiGraspEnv(gym.Env):
     """One robot hand and one object; the action is ONE grasp, the reward says whether it holds.
 
@@ -87,8 +90,14 @@ class MultiGraspEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r} is not one of {self.metadata['render_modes']} or None")
         if metrics not in METRICS:
             raise ValueError(f"metrics {metrics!r} is not one of {METRICS}")
+        if not isinstance(strict, (bool, np.bool_)):
+            raise TypeError(f"strict must be True or False, got {strict!r}")
+        if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or not 1 <= n_points <= MAX_POINTS:
+            raise ValueError(f"n_points must be an integer in [1, {MAX_POINTS}], got {n_points!r}")
+        if isinstance(objects, str):  # one id, not a sequence of one-letter ids
+            objects = [objects]
         scene_class = get_engine(engine)
-        self.protocol, self.strict, self.render_mode, self.n_points = protocol, strict, render_mode, n_points
+        self.protocol, self.strict, self.render_mode, self.n_points = protocol, bool(strict), render_mode, int(n_points)
         self.metrics, self.engine, self.record = metrics, engine, bool(record)
         self.physics = PhysicsConfig.make(physics)
         self.objects = list(objects) if objects is not None else list_objects(split=split, category=category)
@@ -163,7 +172,7 @@ class MultiGraspEnv(gym.Env):
             "instruction": instruction,
         }
         return self._observation(), {"object": object_id, "category": self.asset.category, "hand": self.spec_hand.name,
-                                     "object_mass": float(self.asset.mass)}
+                                     "object_mass": float(self.asset.mass), "geometry": self.asset.geometry}
 
     def step(self, action):
         self._check_open()
@@ -177,6 +186,10 @@ class MultiGraspEnv(gym.Env):
         self.last_wall_time = time.perf_counter() - t0
         reward = 1.0 if info["success"] else 0.0
         return self._observation(), reward, True, False, info
+
+    def __reduce__(self):
+        raise TypeError("a MultiGraspEnv holds a live physics scene and cannot be pickled: pickle its id and "
+                        "arguments (env.spec) and make it again, or use mg_env.make_vec for envs in other processes")
 
     def close(self):
         """Release the physics scene; `reset` and `step` raise afterwards."""
@@ -210,7 +223,7 @@ class MultiGraspEnv(gym.Env):
         frames = [] if self.record else None
         info = run_trial(self.sim, grasp, self.protocol, frames)
         self.last_trajectory = frames
-        info.update(object=self.asset.object_id, hand=self.spec_hand.name)
+        info.update(object=self.asset.object_id, hand=self.spec_hand.name, geometry=self.asset.geometry)
         if self.metrics == "closed":
             info["metrics_closed"] = self._metrics(Grasp.from_vector(self.spec_hand, info["closed_grasp"]))
         if self.metrics is not None:

@@ -2,7 +2,9 @@
 
 Three sources, all with the same `Asset` treatment:
 * primitives (primitives.py): cube_4cm, cube_6cm, cylinder_6x12cm, sphere_6cm (all in "train");
-* procedural categories (categories.py): `<category>_<NNN>`, e.g. `mug_003`, generated on first load;
+* procedural categories (categories.py): `<category>_<NNN>`, e.g. `mug_003`;
+primitives and procedural objects load their pinned mesh and collision model (pinned.py, shipped in
+assets/geometry), so that every machine judges the same geometry;
 * the user library (library.py): meshes imported with `python -m dataset_tools.import_mesh`.
 
 Importing this package builds no mesh; `list_objects()` only formats ids and reads the small
@@ -12,11 +14,13 @@ from __future__ import annotations
 
 import hashlib
 from functools import lru_cache
+from pathlib import Path
 
-from .asset import Asset, PointCloud, N_POINTS
+from .asset import DEFAULT_DENSITY, Asset, PointCloud, N_POINTS
 from .categories import CATEGORIES
 from .primitives import PRIMITIVES, primitive_asset
 
+HULLS_FILE = "hulls.npz"  # an imported object's collision model, in its library entry
 SPLITS = ("train", "val", "test")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 
@@ -94,6 +98,23 @@ def _procedural_index(object_id: str) -> tuple[str, int] | None:
     return None
 
 
+def generated_asset(object_id: str) -> Asset:
+    """A primitive or procedural object built by this machine's code (what pinning writes; what
+    `load_asset` falls back to for an object that is not pinned)."""
+    if object_id in PRIMITIVES:
+        return primitive_asset(object_id)
+    from .procedural import cached_generate, generator_key
+
+    cat_name, index = _procedural_index(object_id)
+    cat = CATEGORIES[cat_name]
+    mesh, labels, params = cached_generate(cat_name, index)
+    asset = Asset(object_id=object_id, category=cat_name, mesh=mesh, face_parts=labels,
+                  part_names=list(cat.parts), density=cat.density,
+                  meta={"source": "procedural", "params": params, "material": cat.material,
+                        "generator": generator_key(), "split": split_of(object_id)})
+    return _with_coacd(asset)
+
+
 def _with_coacd(asset: Asset) -> Asset:
     """Hulls from the CoACD disk cache now if present, else lazily on first `collision_hulls`."""
     from .collision import coacd_hulls, hull_cache_path, load_cached_hulls, COACD_PARAMS
@@ -104,22 +125,61 @@ def _with_coacd(asset: Asset) -> Asset:
     return asset
 
 
+def _with_entry_hulls(asset: Asset, entry: Path) -> Asset:
+    """An imported object keeps its collision model in its library entry (hulls.npz), computed by
+    CoACD on first use: the entry, not the machine, then fixes the geometry its verdicts are made with."""
+    from .collision import coacd_hulls, load_cached_hulls, save_hulls
+
+    stored = load_cached_hulls(entry / HULLS_FILE)
+    if stored is not None:
+        asset.hulls, asset.hull_loader = stored, None
+        return asset
+
+    def compute_and_store(mesh):
+        hulls = coacd_hulls(mesh)
+        try:
+            save_hulls(entry / HULLS_FILE, hulls)
+        except OSError:  # a read-only library: the machine's hull cache still holds them
+            pass
+        return hulls
+
+    if asset.hulls is None:
+        asset.hull_loader = compute_and_store
+    else:  # computed on this machine before the entry kept hulls: keep them with the entry now
+        compute_and_store(asset.mesh)
+    return asset
+
+
+def _pinned(object_id: str, category: str, part_names: list[str], density: float, meta: dict) -> Asset | None:
+    """The object from its shipped mesh and collision model (mg_env.objects.pinned), or None when
+    it is not pinned."""
+    from .pinned import read_pinned
+
+    got = read_pinned(object_id)
+    if got is None:
+        return None
+    mesh, labels, hulls, pin_meta = got
+    meta = {**meta, "collision": {**pin_meta.get("collision", {}), "pinned": True}}
+    return Asset(object_id=object_id, category=category, mesh=mesh, face_parts=labels, part_names=part_names,
+                 density=density, hulls=hulls, meta=meta)
+
+
 @lru_cache(maxsize=512)
 def load_asset(object_id: str) -> Asset:
+    """A library object: primitives and procedural objects from their pinned geometry (shipped in
+    assets/geometry; generated, with CoACD hulls cached on this machine, only when not pinned),
+    imported objects from the user library."""
     if object_id in PRIMITIVES:
-        return primitive_asset(object_id)
+        return _pinned(object_id, object_id.split("_")[0], ["body"], DEFAULT_DENSITY, {}) or primitive_asset(object_id)
     proc = _procedural_index(object_id)
     if proc is not None:
-        from .procedural import cached_generate, generator_key
+        from .procedural import sample_params
 
         cat_name, index = proc
         cat = CATEGORIES[cat_name]
-        mesh, labels, params = cached_generate(cat_name, index)
-        asset = Asset(object_id=object_id, category=cat_name, mesh=mesh, face_parts=labels,
-                      part_names=list(cat.parts), density=cat.density,
-                      meta={"source": "procedural", "params": params, "material": cat.material,
-                            "generator": generator_key(), "split": split_of(object_id)})
-        return _with_coacd(asset)
+        meta = {"source": "procedural", "params": sample_params(cat, index), "material": cat.material,
+                "split": split_of(object_id)}
+        return _pinned(object_id, cat_name, list(cat.parts), cat.density, meta) or generated_asset(object_id)
     lib = _library()
     if object_id in lib:
         from .library import read_library_object
@@ -129,7 +189,7 @@ def load_asset(object_id: str) -> Asset:
         meta["split"] = split_of(object_id)
         asset = Asset(object_id=object_id, category=meta["category"], mesh=mesh, face_parts=labels,
                       part_names=list(meta["part_names"]), density=float(meta["density"]), meta=meta)
-        return _with_coacd(asset)
+        return _with_entry_hulls(_with_coacd(asset), Path(meta["_dir"]))
     raise ValueError(f"unknown object {object_id!r}; see list_objects() ({len(list_objects())} objects)")
 
 

@@ -79,6 +79,16 @@ class Asset:
         return [np.asarray(self.mesh.convex_hull.vertices, dtype=np.float32)]
 
     @property
+    def geometry(self) -> str:
+        """Digest of the mesh and collision model (mg_env.objects.pinned.geometry_hash): equal digests,
+        equal physics input. It names the geometry in `info["geometry"]` and in datasets."""
+        if "_geometry" not in self.__dict__:
+            from .pinned import geometry_hash
+
+            self.__dict__["_geometry"] = geometry_hash(self.mesh, self.collision_hulls)
+        return self.__dict__["_geometry"]
+
+    @property
     def extents(self) -> np.ndarray:
         return np.asarray(self.mesh.extents, dtype=np.float64)
 

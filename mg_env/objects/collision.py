@@ -61,12 +61,18 @@ def load_cached_hulls(path: Path) -> list[np.ndarray] | None:
         return None
 
 
-def run_coacd(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndarray]:
+class CoacdError(RuntimeError):
+    """CoACD could not decompose a mesh (it aborted, or returned no piece) with any of its settings."""
+
+
+def run_coacd(mesh: trimesh.Trimesh, params: dict | None = None, convex_fallback: bool = False) -> list[np.ndarray]:
     """Decompose now (no cache): list of hull vertex arrays, float32 metres.
 
     CoACD runs in a child process (`_coacd_worker`) because it can abort on a C++ assertion for
     some inputs. If it fails with the given params it is retried with preprocess_mode="on" (manifold
-    remeshing first), and as a last resort the convex hull of the mesh is returned.
+    remeshing first). If both fail, the error says so: a convex hull in its place would silently
+    change what the judge tests (a mug without its cavity), so it is only used where asked for
+    (`convex_fallback=True`, and then recorded by the caller).
     """
     import subprocess
     import sys
@@ -77,6 +83,7 @@ def run_coacd(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndar
     with tempfile.TemporaryDirectory(prefix="mg_coacd_") as d:
         src, dst = Path(d) / "in.npz", Path(d) / "out.npz"
         np.savez(src, vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=np.asarray(mesh.faces, dtype=np.int32))
+        why = []
         for p in attempts:
             r = subprocess.run([sys.executable, "-m", "mg_env.objects._coacd_worker", str(src), str(dst), json.dumps(p)],
                                capture_output=True, text=True)
@@ -84,7 +91,12 @@ def run_coacd(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndar
                 hulls = load_cached_hulls(dst)
                 if hulls:
                     return hulls
-    return [np.asarray(mesh.convex_hull.vertices, dtype=np.float32)]
+            tail = (r.stderr.strip().splitlines() or ["no piece returned"])[-1][:200]
+            why.append(f"preprocess_mode={p.get('preprocess_mode')}: exit {r.returncode}, {tail}")
+    if convex_fallback:
+        return [np.asarray(mesh.convex_hull.vertices, dtype=np.float32)]
+    raise CoacdError(f"CoACD failed on a mesh of {len(mesh.faces)} faces ({'; '.join(why)}); its convex hull would "
+                     "change the object the judge tests, so it is not used silently")
 
 
 def coacd_hulls(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.ndarray]:
@@ -94,8 +106,13 @@ def coacd_hulls(mesh: trimesh.Trimesh, params: dict | None = None) -> list[np.nd
     if hulls is not None:
         return hulls
     hulls = run_coacd(mesh, params)
+    save_hulls(path, hulls)
+    return hulls
+
+
+def save_hulls(path: Path, hulls: list[np.ndarray]) -> None:
+    """Hull vertices as one .npz (vertices + offsets), written atomically; read by `load_cached_hulls`."""
     offsets = np.cumsum([0] + [len(h) for h in hulls]).astype(np.int64)
     buf = io.BytesIO()
     np.savez(buf, vertices=np.vstack(hulls).astype(np.float32), offsets=offsets)
     atomic_write_bytes(path, buf.getvalue())
-    return hulls
