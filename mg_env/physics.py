@@ -59,7 +59,12 @@ class PhysicsConfig:
     wrist_force_limit: float = 1e3
 
     # --- approach and closing (every protocol) ---
-    pregrasp_distance: float = 0.05  # m, the hand starts this far back along its approach axis
+    pregrasp_distance: float = 0.05  # m, the hand starts this far back along its approach axis ...
+    max_pregrasp_distance: float = 0.15  # m ... or, where the open hand would start inside the object there,
+    #                                      farther back in steps of pregrasp_distance up to this (a kettle's
+    #                                      body reached 3.9 cm past a 5 cm pre-grasp; 15 cm clears 30 cm objects)
+    approach_clearance: float = 0.0  # m, the open hand at the start may be at most this deep in the object:
+    #                                  none (a start in collision shoves the object before the grasp begins)
     approach_time: float = 0.15  # s
     close_time: float = 0.25  # s, finger targets ramp from open to the grasp (a step target ejects objects)
     squeeze_time: float = 0.10  # s
@@ -99,6 +104,9 @@ class PhysicsConfig:
                                  + f", got {v!r}")
         if self.control_hz > self.sim_hz:
             raise ValueError(f"physics.control_hz ({self.control_hz}) must be <= sim_hz ({self.sim_hz})")
+        if self.max_pregrasp_distance < self.pregrasp_distance:
+            raise ValueError(f"physics.max_pregrasp_distance ({self.max_pregrasp_distance}) must be >= "
+                             f"pregrasp_distance ({self.pregrasp_distance})")
         if self.rest_offset >= self.contact_offset:
             raise ValueError(f"physics.rest_offset ({self.rest_offset}) must be < contact_offset ({self.contact_offset})")
         if self.touch_distance > 2 * self.contact_offset:
@@ -135,6 +143,7 @@ class PhysicsConfig:
 _MIN = {
     "friction": (0.0, True), "restitution": (0.0, True), "rest_offset": (0.0, True), "touch_distance": (0.0, True),
     "max_initial_penetration": (0.0, True), "object_height": (0.0, False), "pregrasp_distance": (0.0, True),
+    "max_pregrasp_distance": (0.0, True), "approach_clearance": (0.0, True),
     "squeeze_amount": (0.0, True), "load_g": (0.0, True), "solver_position_iterations": (1, True),
     "solver_velocity_iterations": (0, True), "success_min_lift": (0.0, True), "lift_height": (0.0, True),
 }
@@ -147,7 +156,7 @@ _MAX = {
     "friction": 10.0, "restitution": 1.0,  # coefficients: > 10 is glue, > 1 creates energy
     "contact_offset": 0.05, "rest_offset": 0.05, "touch_distance": 0.1,  # m; beyond, "touching" is not contact
     "max_initial_penetration": 0.02,  # m: 2 cm inside the object is no grasp to judge
-    "object_height": 10.0, "pregrasp_distance": 0.5, "squeeze_amount": 1.0, "load_g": 20.0,
+    "object_height": 10.0, "pregrasp_distance": 0.5, "max_pregrasp_distance": 0.5, "approach_clearance": 0.02, "squeeze_amount": 1.0, "load_g": 20.0,
     "load_max_drift": 0.5, "load_max_rotation": math.pi, "lift_height": 2.0, "success_min_lift": 2.0,
     "success_max_drift": 0.5, "direction_max_drift": 0.5,
     # phases: a trial of many seconds is a different test (and a slow one)

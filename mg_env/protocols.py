@@ -1,8 +1,10 @@
 """The grasp trial: one function per protocol, written against a small engine interface.
 
-Every protocol starts the same way (`place_and_close`): the hand is placed at the grasp to measure
-initial penetration, then teleported to a pre-grasp backed off along its approach axis with the
-fingers open; the wrist moves to the grasp, the fingers close on ramped targets and squeeze a
+Every protocol starts the same way (`place_and_close`): the initial penetration of the hand placed
+at the grasp is measured geometrically (`mg_env.metrics.penetration.initial_penetration`: the hand's
+collision shapes against the object's collision model, the same in every engine), then the hand is
+teleported to a pre-grasp backed off along its approach axis with the fingers open, as far back as
+it takes to start clear of the object (`clear_start`; none within reach: "approach blocked"); the wrist moves to the grasp, the fingers close on ramped targets and squeeze a
 little further, with the object floating. A grasp that has failed by then (initial penetration, no
 hand link touching after closing) is judged without loads; the others are loaded by a protocol:
 
@@ -27,6 +29,7 @@ import numpy as np
 from .engines import Scene
 from .grasp import Grasp
 from .hands import HandSpec
+from .metrics.penetration import initial_penetration
 from .physics import GRAVITY, PhysicsConfig
 
 PROTOCOLS = ("hold", "six_directions", "lift")
@@ -103,29 +106,58 @@ def motion(start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
 
 
 def probe_placed(t: Trial) -> tuple[list, float]:
-    """Contacts of the hand placed exactly at the grasp, the object held still, and their deepest
-    penetration (m): what the initial-penetration rule judges."""
+    """Contacts of the hand placed exactly at the grasp, the object held still (which links touch),
+    and the engine's own deepest penetration (m: its contacts' separation, kept for comparison)."""
     t.scene.place_object()
     t.scene.set_hand(t.T_grasp, t.spec.tree_qpos(t.grasp.joints))
     contacts = t.scene.probe_contacts()
     return contacts, max([0.0] + [-sep for _, sep, _ in contacts])
 
 
-def place_and_close(t: Trial) -> dict:
-    """Initial penetration at the grasp pose, then approach, ramped close and squeeze."""
-    s, spec, ph = t.scene, t.spec, t.physics
-    initial, max_pen = probe_placed(t)
-    initial_links = sorted(l for l, sep, _ in initial if sep <= ph.touch_distance)
+def start_distances(ph: PhysicsConfig) -> list[float]:
+    """Where the open hand may start, back along the approach axis: pregrasp_distance, then steps of
+    it up to max_pregrasp_distance."""
+    step = ph.pregrasp_distance
+    if step <= 0:
+        return [0.0]
+    n = max(1, int(np.floor(ph.max_pregrasp_distance / step + 1e-9)))
+    return [step * k for k in range(1, n + 1)]
 
+
+def clear_start(t: Trial, q_open: np.ndarray) -> float | None:
+    """How far back along the approach axis the open hand starts: the nearest of `start_distances`
+    at which it is clear of the object's collision model (no trial starts in collision: one that did
+    shoved the object before the grasp began), or None when none is."""
+    approach = t.grasp.to_matrix()[:3, :3] @ np.asarray(t.spec.approach)  # object frame = world rotation
+    for d in start_distances(t.physics):
+        start = Grasp(t.spec.name, t.grasp.position - approach * d, t.grasp.rotation, q_open)
+        if initial_penetration(t.spec, start, t.scene.asset) <= t.physics.approach_clearance:
+            return d
+    return None
+
+
+def place_and_close(t: Trial) -> dict:
+    """Initial penetration at the grasp pose, then a clear start, approach, ramped close and squeeze.
+    Returns early (no motion simulated) when no clear start exists."""
+    s, spec, ph = t.scene, t.spec, t.physics
+    initial, engine_pen = probe_placed(t)
+    initial_links = sorted(l for l, sep, _ in initial if sep <= ph.touch_distance)
+    placed = {"max_penetration": initial_penetration(spec, t.grasp, s.asset), "engine_penetration": float(engine_pen),
+              "initial_contact_links": initial_links}
+    q_open = spec.opened_pose(t.grasp.joints)
+    start = clear_start(t, q_open)
+    placed["pregrasp_distance"] = start
+    if start is None:
+        return {**placed, "closed_contact_links": []}
     approach_world = t.T_grasp[:3, :3] @ np.asarray(spec.approach)
     T_pre = t.T_grasp.copy()
-    T_pre[:3, 3] -= approach_world * ph.pregrasp_distance
-    q_open = spec.opened_pose(t.grasp.joints)
+    T_pre[:3, 3] -= approach_world * start
     s.place_object()
     s.set_hand(T_pre, spec.tree_qpos(q_open))
     if t.frames is not None:
         t.record("pre-grasp")
-    for p in _lerp(T_pre[:3, 3], t.T_grasp[:3, 3], ph.steps(ph.approach_time)):
+    approach_steps = ph.steps(ph.approach_time * start / ph.pregrasp_distance) if ph.pregrasp_distance else 1
+    for p in _lerp(T_pre[:3, 3], t.T_grasp[:3, 3], approach_steps):
         T = t.T_grasp.copy()
         T[:3, 3] = p
         t.drive(T, q_open, "approach")
@@ -133,8 +165,7 @@ def place_and_close(t: Trial) -> dict:
         t.drive(t.T_grasp, q, "close")
     for q in _lerp(t.grasp.joints, t.q_squeeze, ph.steps(ph.squeeze_time)):
         t.drive(t.T_grasp, q, "squeeze")
-    return {"max_penetration": float(max_pen), "initial_contact_links": initial_links,
-            "closed_contact_links": t.touching()}
+    return {**placed, "closed_contact_links": t.touching()}
 
 
 def hand_directions(t: Trial) -> list[tuple[np.ndarray, str]]:
@@ -230,7 +261,10 @@ def run_trial(scene: Scene, grasp: Grasp, protocol: str = DEFAULT_PROTOCOL, fram
                                spec.grasp_joints(scene.tree_q()))
     pen = placed["max_penetration"]
     first = [(pen <= ph.max_initial_penetration,
-              f"initial penetration {pen * 1000:.1f} mm > {ph.max_initial_penetration * 1000:.1f} mm")]
+              f"initial penetration {pen * 1000:.1f} mm > {ph.max_initial_penetration * 1000:.1f} mm"),
+             (placed["pregrasp_distance"] is not None,
+              f"approach blocked: the open hand collides with the object at every start up to "
+              f"{max(start_distances(ph)) * 100:.0f} cm back along the approach axis")]
     if protocol != "lift":  # the legacy lift, as it always was, asks for contact at the end only
         first.append((bool(placed["closed_contact_links"]), "no hand link touches the object after closing"))
     # The verdict is the first failed check, and these come first: once one fails, the loads cannot

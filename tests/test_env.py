@@ -72,7 +72,7 @@ def test_bad_grasps_fail(hand, spoil):
         assert info["failure"] == "no hand link touches the object after closing"
         assert not info["loads_tested"] and info["directions_tested"] == 0  # the verdict was known
     if spoil is wrist_inside:  # starts deep inside the object: penetration says so
-        assert info["max_penetration"] > 0.01 and info["failure"].startswith("initial penetration")
+        assert info["max_penetration"] > 0.005 and info["failure"].startswith("initial penetration")  # well past 3 mm
 
 
 @pytest.mark.parametrize("hand", HANDS)

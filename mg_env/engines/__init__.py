@@ -42,6 +42,7 @@ class Scene(Protocol):
     spec: HandSpec
     physics: PhysicsConfig
     n_steps: int  # engine steps so far: the trial reports how many it took
+    asset: Asset | None  # the object `set_object` put in the scene (the geometric checks read its hulls)
 
     @property
     def object_origin(self) -> np.ndarray:

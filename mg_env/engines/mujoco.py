@@ -256,6 +256,7 @@ class MujocoScene:
     def __init__(self, spec: HandSpec, physics: PhysicsConfig | None = None,
                  config: MujocoConfig | dict | None = None):
         self.spec, self.physics, self.config = spec, PhysicsConfig.make(physics), MujocoConfig.make(config)
+        self.asset = None
         ratio = self.config.sim_hz / self.physics.control_hz
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(f"MujocoConfig.sim_hz={self.config.sim_hz} must be a multiple of "
@@ -370,6 +371,7 @@ class MujocoScene:
 
     def set_object(self, asset) -> None:
         """Put `asset` in the scene (replacing the previous one): its hulls, its real mass and inertia."""
+        self.asset = asset
         s = self._mjspec
         body = s.body(OBJECT_BODY)
         for g in list(body.geoms):
