@@ -23,7 +23,6 @@ not match. User errors (bad numbers, unknown hand or object, --out a file) print
 """
 from __future__ import annotations
 
-import argparse
 import fcntl
 import functools
 import hashlib
@@ -36,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_env.cli import int_at_least
+from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 
 from .card import empty_shard_reason
 from mg_env.datasets import BUILD_FILE  # written first: the build parameters; marks the folder as ours
@@ -45,7 +44,7 @@ DEX_HANDS = ("allegro", "shadow")
 LOCK_FILE = ".lock"
 
 
-class BuildError(ValueError):
+class BuildError(UsageError):
     """A user error (arguments, the --out folder): the CLI prints it as one line."""
 
 
@@ -235,7 +234,7 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
                        "conversations": sum(1 for c in convs if c["hands"][0] == h)}
     from .synth.cross_check import agreement
 
-    from .card import card_stats, dataset_card
+    from .card import card_stats, write_card
     from .recheck import recheck_grasps
 
     stats = {"seed": seed, "objects": objects, "hands": hands, "n_grasps": len(rows), "n_conversations": len(convs),
@@ -254,7 +253,7 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
         stats["recheck"] = recheck_grasps(grasps, recheck_per_hand, seed)
         atomic_write_json(out / "recheck.json", stats["recheck"])
     atomic_write_json(out / "stats.json", stats)
-    atomic_write_bytes(out / "README.md", dataset_card(stats).encode())
+    write_card(out, stats)  # README.md and, for long lists, the CSVs beside it
     conv_source = "regenerable" if rewrite is None else "rewritten"  # may grasps + seed reproduce them?
     write_manifest(out, build={**(request or {"hands": hands, "objects": objects, "seed": seed}),
                                "conversations": conv_source},
@@ -269,7 +268,10 @@ def _load_hook(spec: str | None):
     import importlib
 
     mod, _, fn = spec.partition(":")
-    return getattr(importlib.import_module(mod), fn)
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise BuildError(f"--llm-rewrite {spec!r}: {e} (give module:function)") from None
 
 
 def _unique(items, what: str) -> list[str]:
@@ -315,7 +317,7 @@ def _check_out(out: Path) -> None:
 @contextmanager
 def build_lock(out: Path):
     """Hold DIR/.lock (fcntl, released by the OS even on kill -9) for the whole build."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     f = open(out / LOCK_FILE, "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -341,7 +343,14 @@ def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:
     diffs = []
     stored_path = out / BUILD_FILE
     if stored_path.exists():
-        stored = json.loads(stored_path.read_text())
+        try:
+            stored = json.loads(stored_path.read_text())
+        except json.JSONDecodeError as e:
+            stored = e
+        if not isinstance(stored, dict):
+            raise BuildError(f"--out {out}: {BUILD_FILE} is not a JSON object of build parameters "
+                             f"({stored.msg if isinstance(stored, json.JSONDecodeError) else type(stored).__name__}); "
+                             f"fix it, or delete it and rerun (the build writes it anew)")
         for key in ("hands", "objects", "grasps_per_object", "seed", "params"):
             if stored.get(key) != request[key]:
                 diffs.append(f"{key}: dataset {stored.get(key)}, now {request[key]}")
@@ -503,22 +512,25 @@ def _run_pool(fn, args: list[tuple], workers: int, done, tqdm) -> None:
             tqdm.write(f"a worker died ({e}); restarting the pool for the unfinished shards", file=sys.stderr)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.build", description=__doc__.split("\n")[0])
-    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__.split("\n")[0])
+    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"], help="hands to synthesise grasps for")
     ap.add_argument("--objects", type=int_at_least(1), default=2,
                     help="number of objects (chosen by seed) unless --object-ids")
-    ap.add_argument("--object-ids", nargs="+", default=None)
+    ap.add_argument("--object-ids", nargs="+", default=None, help="these library objects")
     ap.add_argument("--all-objects", action="store_true",
                     help="every library object, built category by category in turn (how v1 is built)")
-    ap.add_argument("--grasps-per-object", type=int_at_least(1), default=4)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--workers", type=int_at_least(1), default=1)
-    ap.add_argument("--ray", action="store_true")
-    ap.add_argument("--seed", type=int_at_least(0), default=0)
+    ap.add_argument("--grasps-per-object", type=int_at_least(1), default=4,
+                    help="kept grasps wanted per (object, hand)")
+    ap.add_argument("--out", required=True, help="dataset folder: new, empty, or a dataset of this tool (resumed)")
+    ap.add_argument("--workers", type=int_at_least(1), default=1, help="processes (one shard each at a time)")
+    ap.add_argument("--ray", action="store_true", help="run the shards as ray tasks instead")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="object choice and every shard's seed")
     ap.add_argument("--max-shards", type=int_at_least(0), default=None, help="stop after this many new shards")
-    ap.add_argument("--batch", type=int_at_least(1), default=default_params()["batch"])
-    ap.add_argument("--steps", type=int_at_least(1), default=default_params()["steps"])
+    ap.add_argument("--batch", type=int_at_least(1), default=default_params()["batch"],
+                    help="synthesis: candidates optimised together")
+    ap.add_argument("--steps", type=int_at_least(1), default=default_params()["steps"],
+                    help="synthesis: optimiser steps per batch")
     ap.add_argument("--panda-candidates-factor", type=int_at_least(1), default=default_params()["panda_candidates_factor"],
                     help="antipodal candidates per wanted Panda grasp")
     ap.add_argument("--max-tests-factor", type=int_at_least(1), default=default_params()["max_tests_factor"],
@@ -531,31 +543,32 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true",
                     help="rebuild the shards of an existing dataset that were built with other parameters")
     a = ap.parse_args(argv)
-    try:
-        if a.object_ids:
-            objects = a.object_ids
-        elif a.all_objects:
-            from mg_env.objects import list_objects
+    if a.object_ids:
+        objects = a.object_ids
+    elif a.all_objects:
+        from mg_env.objects import list_objects
 
-            by_category = choose_objects(len(list_objects()), a.seed, build_order=True)
-            objects = sorted(set(list_objects()) - set(by_category)) + by_category  # the primitives first
-        else:
-            objects = choose_objects(a.objects, a.seed)
-            if len(objects) < a.objects:
-                raise BuildError(f"--objects {a.objects}: the library has only {len(objects)} objects")
-        stats = build(a.hands, objects, a.grasps_per_object, a.out, seed=a.seed, workers=a.workers, use_ray=a.ray,
-                      max_shards=a.max_shards,
-                      params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
-                              "max_tests_factor": a.max_tests_factor,
-                              **({"cross_check": a.cross_check} if a.cross_check else {})},
-                      rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate, force=a.force)
-    except BuildError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        by_category = choose_objects(len(list_objects()), a.seed, build_order=True)
+        objects = sorted(set(list_objects()) - set(by_category)) + by_category  # the primitives first
+    else:
+        objects = choose_objects(a.objects, a.seed)
+        if len(objects) < a.objects:
+            raise BuildError(f"--objects {a.objects}: the library has only {len(objects)} objects")
+    stats = build(a.hands, objects, a.grasps_per_object, a.out, seed=a.seed, workers=a.workers, use_ray=a.ray,
+                  max_shards=a.max_shards,
+                  params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
+                          "max_tests_factor": a.max_tests_factor,
+                          **({"cross_check": a.cross_check} if a.cross_check else {})},
+                  rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate, force=a.force)
     if stats:
         print(json.dumps(stats["per_hand"], indent=1))
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-build`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run(main))
