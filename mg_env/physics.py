@@ -163,3 +163,14 @@ _MAX = {
     "approach_time": 5.0, "close_time": 5.0, "squeeze_time": 5.0, "load_time": 5.0, "lift_time": 5.0,
     "hold_time": 5.0, "direction_time": 5.0,
 }
+
+
+# --- the robust verdict (mg_env.robust): the same trial under K seeded perturbations ---
+# What differs between a simulated grasp and the same grasp elsewhere (another machine's float
+# rounding, a real hand's calibration, an object's real material): a verdict that flips within these
+# is on a knife's edge. 4-19 % of v1's accepted grasps flipped under a 0.5 mm / 0.5 deg nudge.
+ROBUST_K = 8  # perturbed trials per grasp: a fraction in steps of 1/8
+ROBUST_POSITION = 0.001  # m, wrist offset per axis, uniform in +-1 mm (twice the nudge that flipped verdicts)
+ROBUST_ROTATION = math.radians(1.0)  # rad, wrist turn about a random axis, uniform in +-1 deg
+ROBUST_FRICTION = 0.10  # friction x U(1 - 0.1, 1 + 0.1): rubber-on-plastic varies this much between samples
+ROBUST_MASS = 0.10  # object mass (density) x U(0.9, 1.1): the procedural densities are estimates
