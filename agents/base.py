@@ -165,15 +165,18 @@ def _with_named_options(name: str, cls: type, build, *args, **kwargs) -> Agent:
         raise ValueError(f"agent {name!r}: {e}; its options: {opts}") from e
 
 
-def parse_agent_args(pairs: list[str] | None) -> dict:
-    """`["k=v", ...]` from the command line -> kwargs (values parsed as JSON when they parse)."""
+def parse_agent_args(pairs: list[str] | None, flag: str = "--agent-arg") -> dict:
+    """`["k=v", ...]` from the command line -> kwargs. A value is parsed as JSON when it parses; one
+    that starts like a JSON list, object or string must parse (a typo there is not a plain string)."""
     out = {}
     for p in pairs or []:
-        if "=" not in p:
-            raise ValueError(f"--agent-arg {p!r} must look like key=value")
-        k, v = p.split("=", 1)
+        k, eq, v = p.partition("=")
+        if not eq or not k:
+            raise ValueError(f"{flag} {p!r} must look like key=value")
         try:
             out[k] = json.loads(v)
-        except json.JSONDecodeError:
+        except json.JSONDecodeError as e:
+            if v.lstrip()[:1] in ('[', '{', '"'):
+                raise ValueError(f"{flag} {p!r}: the value is not valid JSON ({e.msg} at column {e.colno})") from None
             out[k] = v
     return out

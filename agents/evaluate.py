@@ -30,19 +30,21 @@ from pathlib import Path
 
 import numpy as np
 
+from mg_env.cli import Parser, UsageError, about, int_at_least, make_folder, run
 from mg_env.datasets.conversations import main_part
 from mg_env.datasets import load_dataset
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.metrics import chamfer_cm
+from mg_env.protocols import PROTOCOLS
 
-from .base import Agent, available_agents, make_agent, parse_agent_args
+from .base import Agent, agent_class, available_agents, make_agent, parse_agent_args
 from .report import summarise, write_outputs
 from .samples import SPLITS, Sample, make_samples, sample_seed, subset
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = Parser(description=__doc__)
     p.add_argument("--agent", required=True, help=f"agent name: {', '.join(available_agents())}")
     p.add_argument("--checkpoint", default=None, help="folder of a trained agent (agent.save)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="K=V",
@@ -50,17 +52,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dataset", required=True, help="dataset folder (dataset_tools.build output)")
     p.add_argument("--split", default="test", choices=SPLITS, help="object split of the samples")
     p.add_argument("--objects", nargs="*", default=None, help="only these objects (e.g. a fixture's)")
-    p.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
-    p.add_argument("--limit", type=int, default=None, help="at most N samples per hand (seeded subset)")
-    p.add_argument("--seed", type=int, default=0, help="subset and per-sample agent seeds")
-    p.add_argument("--protocol", default=None, help="env protocol (default: the env's own, the honest test)")
+    p.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"], help="hands to evaluate")
+    p.add_argument("--limit", type=int_at_least(1), default=None, help="at most N samples per hand (seeded subset)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="subset and per-sample agent seeds")
+    p.add_argument("--protocol", default=None, choices=PROTOCOLS,
+                   help="env protocol (default: the env's own, the honest test)")
     p.add_argument("--engine", default="physx", choices=("physx", "mujoco"),
                    help="the judge's physics engine (mujoco: the second judge, same protocol)")
-    p.add_argument("--num-envs", type=int, default=1, help="envs side by side through mg_env.make_vec (processes)")
+    p.add_argument("--num-envs", type=int_at_least(1), default=1,
+                   help="envs side by side through mg_env.make_vec (processes)")
     p.add_argument("--name", default=None, help="row name in the tables (default: the agent name)")
     p.add_argument("--out", required=True, help="output folder (resumable)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads (1: the machine is shared)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
 
 
@@ -280,22 +284,44 @@ def act_on(agent: Agent, judge, s: Sample, seed: int, name: str) -> tuple[Grasp,
     return grasp, {"time_s": t_cpu, "wall_s": t_wall, "seed": k}
 
 
-def main(argv=None) -> int:
+def check_out(out: Path) -> None:
+    """--out must be new, empty or a run of this command (its run.json): never a folder of other files."""
+    if out.is_dir() and any(out.iterdir()) and not (out / "run.json").exists():
+        raise UsageError(f"--out {out} is not empty and holds no agents.evaluate run (run.json); "
+                         "choose a new or empty folder")
+    make_folder(out)
+
+
+def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     import torch
 
     torch.set_num_threads(a.threads)
     for h in a.hands:
-        get_hand(h)  # unknown hand names: a clear ValueError before anything loads
+        with about("--hands"):
+            get_hand(h)  # unknown hand names: a clear error before anything loads
     kwargs = parse_agent_args(a.agent_arg)
-    agent = make_agent(a.agent, checkpoint=a.checkpoint, **kwargs)
-    for h in a.hands:
-        agent.check_hand(h)
-    ds = load_dataset(a.dataset)
+    with about("--agent"):
+        agent_class(a.agent)
+    check_out(Path(a.out))
+    with about("--checkpoint" if a.checkpoint else "--agent-arg" if kwargs else "--agent"):
+        agent = make_agent(a.agent, checkpoint=a.checkpoint, **kwargs)
+    with about("--hands"):
+        for h in a.hands:
+            agent.check_hand(h)
+    with about("--dataset"):
+        ds = load_dataset(a.dataset)
+    if a.objects:
+        known = {g.object_id for g in ds.grasps}
+        unknown = [o for o in a.objects if o not in known]
+        if unknown:
+            raise UsageError(f"--objects: {unknown} not in dataset {a.dataset} (its objects: "
+                             f"{', '.join(sorted(known)[:8])}{' ...' if len(known) > 8 else ''})")
     samples = make_samples(ds, a.split, a.hands, a.objects)
     missing = [h for h in a.hands if not any(s.hand == h for s in samples)]
     if missing:
-        raise ValueError(f"dataset {a.dataset} has no {a.split!r} samples for hand(s) {missing}")
+        flags = "--split/--objects" if a.objects else "--split"
+        raise UsageError(f"{flags}: dataset {a.dataset} has no {a.split!r} samples for hand(s) {missing}")
     samples = subset(samples, a.limit, a.seed)
     config = {"dataset": str(Path(a.dataset).resolve()), "split": a.split, "hands": a.hands, "limit": a.limit,
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
@@ -306,5 +332,10 @@ def main(argv=None) -> int:
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-evaluate`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

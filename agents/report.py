@@ -9,7 +9,6 @@ table replaces the text between `<!-- table:start -->` and `<!-- table:end -->` 
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mg_env.cache import atomic_write_bytes, atomic_write_json
+from mg_env.cli import Parser, about, run
 
 HAND_TITLES = {"allegro": "Allegro", "shadow": "Shadow", "panda": "Panda"}
 # Table 2 columns per hand: (record field, column title, decimals)
@@ -190,7 +190,10 @@ def load_run(folder: str | Path) -> dict:
     p = Path(folder) / "summary.json"
     if not p.exists():
         raise FileNotFoundError(f"{folder} has no summary.json: not a finished agents.evaluate run")
-    return json.loads(p.read_text())
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p} is not valid JSON ({e}): rerun agents.evaluate on {folder}") from None
 
 
 def replace_between_markers(path: Path, text: str, start: str = "<!-- table:start -->",
@@ -202,25 +205,34 @@ def replace_between_markers(path: Path, text: str, start: str = "<!-- table:star
     atomic_write_bytes(path, (doc[:a] + "\n" + text + doc[b:]).encode())
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    p = Parser(description=__doc__)
     p.add_argument("runs", nargs="+", help="run folders written by agents.evaluate")
     p.add_argument("--markdown", help="a Markdown file with <!-- table:start --> / <!-- table:end --> markers")
     p.add_argument("--marker", default="table", help="marker name: <!-- NAME:start --> ... <!-- NAME:end -->")
     p.add_argument("--png", help="write a merged bar chart here")
     p.add_argument("--csv", help="write the merged CSV (with intervals) here")
     a = p.parse_args(argv)
-    summaries = [load_run(r) for r in a.runs]
+    with about("runs"):
+        summaries = [load_run(r) for r in a.runs]
     md = table_markdown(summaries)
     print(md)
     if a.markdown:
-        replace_between_markers(Path(a.markdown), md, f"<!-- {a.marker}:start -->", f"<!-- {a.marker}:end -->")
+        with about("--markdown"):
+            replace_between_markers(Path(a.markdown), md, f"<!-- {a.marker}:start -->", f"<!-- {a.marker}:end -->")
     if a.png:
-        bar_chart(summaries, a.png)
+        with about("--png"):
+            bar_chart(summaries, a.png)
     if a.csv:
-        atomic_write_bytes(Path(a.csv), table_csv(summaries).encode())
+        with about("--csv"):
+            atomic_write_bytes(Path(a.csv), table_csv(summaries).encode())
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-report`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

@@ -15,59 +15,61 @@ Writes OUT/model.pt, OUT/config.json (every hyper-parameter, data sizes, times) 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from dataclasses import MISSING, asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import (UsageError, about, arg, float_in, int_at_least, make_folder, parser_from_dataclass,
+                        positive_float, run)
 
 
 @dataclass
 class Args:
-    dataset: str = ""
-    out: str = "runs/cvae_ckpt"
-    seed: int = 0
+    dataset: str = arg("", "dataset folder (dataset_tools.build output)", required=True)
+    out: str = arg("runs/cvae_ckpt", "checkpoint folder")
+    seed: int = arg(0, "torch, batch order, val subset", type=int_at_least(0))
     # --- model ------------------------------------------------------------------------------------
-    latent: int = 32  # z size: GraspTTA uses 64 for ~60 MANO numbers; our grasp vectors have at most 31
-    width: int = 256  # hidden width of condition / encoder / decoder MLPs: ~0.5 M parameters, CPU-trainable
-    point_width: int = 256  # PointNet feature size (GraspTTA's PointNet encoder gives 1024; smaller for ~50 objects)
-    text_width: int = 128  # the 384-d MiniLM embedding is projected to this before it joins the condition
-    n_points: int = 512  # object points per forward: a max-pooled PointNet feature is stable by a few hundred
+    latent: int = arg(32, "z size: GraspTTA uses 64 for ~60 MANO numbers; our grasp vectors have at most 31",
+                      type=int_at_least(1))
+    width: int = arg(256, "hidden width of condition / encoder / decoder MLPs: ~0.5 M parameters, CPU-trainable",
+                     type=int_at_least(1))
+    point_width: int = arg(256, "PointNet feature size (GraspTTA's PointNet encoder gives 1024; smaller for "
+                                "~50 objects)", type=int_at_least(1))
+    text_width: int = arg(128, "the 384-d MiniLM embedding is projected to this before it joins the condition",
+                          type=int_at_least(1))
+    n_points: int = arg(512, "object points per forward: a max-pooled PointNet feature is stable by a few hundred",
+                        type=int_at_least(1))
     # --- optimisation -----------------------------------------------------------------------------
-    batch: int = 64  # samples per step: ~100 steps per epoch on ~7 K train samples
-    lr: float = 1e-3  # Adam's usual rate for MLPs of this size
-    weight_decay: float = 1e-4  # mild: ~50 train objects are few, the point encoder can memorise them
-    # KL weight: the ELBO's own 1.0. On the fixture (train samples, no val there) 0.01 and 0.1 left a gap
-    # between posterior and prior: point error at z = 0 of 7.6 / 5.8 cm against 3.1 cm at 1.0.
-    beta: float = 1.0
-    w_points: float = 1.0  # hand-point error in cm: 1 cm of mean point error weighs as much as ~1 unit of x MSE
-    points_per_hand: int = 256  # of the 2048 hand surface points: the mean distance converges well before
-    epochs: int = 400  # upper bound; --max-minutes usually ends training first
-    max_minutes: float = 25.0  # the brief: train on this CPU in under 30 minutes (wall clock, whole script)
-    val_every: int = 2  # epochs between val checks (a val pass costs about one tenth of an epoch)
-    z_scales: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0])  # candidates for the test-time spread of z
-    val_env_limit: int = 20  # val samples per hand judged by env.step per z_scale candidate
-    threads: int = 1  # torch threads: the machine is shared by several engineers
-    max_steps: int | None = None  # stop after this many optimiser steps (tests)
+    batch: int = arg(64, "samples per step: ~100 steps per epoch on ~7 K train samples", type=int_at_least(1))
+    lr: float = arg(1e-3, "Adam's usual rate for MLPs of this size", type=positive_float)
+    weight_decay: float = arg(1e-4, "mild: ~50 train objects are few, the point encoder can memorise them",
+                              type=float_in(0.0))
+    beta: float = arg(1.0, "KL weight: the ELBO's own 1.0. On the fixture (train samples, no val there) 0.01 and "
+                           "0.1 left a gap between posterior and prior: point error at z = 0 of 7.6 / 5.8 cm "
+                           "against 3.1 cm at 1.0", type=float_in(0.0))
+    w_points: float = arg(1.0, "weight of the hand-point error in cm: 1 cm of mean point error weighs as much as "
+                               "~1 unit of x MSE", type=float_in(0.0))
+    points_per_hand: int = arg(256, "of the 2048 hand surface points: the mean distance converges well before",
+                               type=int_at_least(1))
+    epochs: int = arg(400, "upper bound; --max-minutes usually ends training first", type=int_at_least(1))
+    max_minutes: float = arg(25.0, "the brief: train on this CPU in under 30 minutes (wall clock, whole script)",
+                             type=positive_float)
+    val_every: int = arg(2, "epochs between val checks (a val pass costs about one tenth of an epoch)",
+                         type=int_at_least(1))
+    z_scales: list[float] = arg([0.0, 0.5, 1.0], "candidates for the test-time spread of z", type=float_in(0.0))
+    val_env_limit: int = arg(20, "val samples per hand judged by env.step per z_scale candidate",
+                             type=int_at_least(1))
+    threads: int = arg(1, "torch threads: the machine is shared by several engineers", type=int_at_least(1))
+    max_steps: int | None = arg(None, "stop after this many optimiser steps (tests)", type=int_at_least(1))
 
 
-def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in Args.__dataclass_fields__.values():
-        default = f.default if f.default_factory is MISSING else f.default_factory()
-        if f.name == "z_scales":
-            p.add_argument("--z-scales", type=float, nargs="+", default=default)
-        elif f.name == "max_steps":
-            p.add_argument("--max-steps", type=int, default=None)
-        else:
-            p.add_argument("--" + f.name.replace("_", "-"), type=type(default), default=default,
-                           required=f.name == "dataset")
-    return Args(**vars(p.parse_args(argv)))
+def parse_args(argv: list[str] | None = None) -> Args:
+    return Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
 
 
 # --- data ----------------------------------------------------------------------------------------------
@@ -167,10 +169,12 @@ def train(args: Args) -> dict:
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
-    ds = load_dataset(args.dataset)
+    with about("--dataset"):
+        ds = load_dataset(args.dataset)
+    out = make_folder(args.out)
     train_s, val_s = make_samples(ds, "train"), make_samples(ds, "val")
     if not train_s:
-        raise ValueError(f"dataset {args.dataset} has no train samples")
+        raise UsageError(f"--dataset {args.dataset} has no train samples")
     val_note = "val split"
     if not val_s:  # the tiny fixture has no val objects: validate on train (said in the config)
         val_s, val_note = train_s, "no val split in this dataset: train samples used for validation"
@@ -187,8 +191,6 @@ def train(args: Args) -> dict:
               "n_train_objects": len(tr.objects), "n_val_samples": len(val_s), "validation": val_note}
     model = build_model(config)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     log = open(out / "train_log.jsonl", "w")
     best, best_state, step, epoch = float("inf"), None, 0, 0
     t_cpu0 = time.process_time()
@@ -262,13 +264,17 @@ def choose_z_scale(agent, val_samples, args: Args, out: Path) -> tuple[float, di
     return float(best), scores
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    cfg = train(args)
+def main(argv: list[str] | None = None) -> int:
+    cfg = train(parse_args(argv))
     print(json.dumps({k: cfg[k] for k in ("z_scale", "z_choice", "epochs_run", "train_wall_minutes",
                                           "best_val_points_cm_z0", "n_train_samples")}, indent=1))
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-train-cvae`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

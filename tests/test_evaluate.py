@@ -139,7 +139,7 @@ def test_cli_end_to_end_and_clear_errors(tmp_path, capsys):
         main(["--agent", "nope", *args])
     with pytest.raises(ValueError, match="unknown hand 'ability'"):
         main(["--agent", "random", "--hands", "ability", *args])
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(ValueError, match="--checkpoint: .* does not exist"):
         main(["--agent", "cvae", "--checkpoint", str(tmp_path / "none"), *args])
     with pytest.raises(ValueError, match="no 'test' samples"):
         main(["--agent", "random", *args[:2], "--split", "test", *args[4:]])

@@ -240,8 +240,9 @@ def test_ablations_train_each_flag_with_one_budget_and_score_it(tmp_path):
     """agents.graspllm.ablate: each variant = the recipe + one flag, the same step caps, scored by agents.evaluate."""
     from agents.graspllm.ablate import main as ablate
 
-    rows = ablate(["--config", "tiny", "--data", FIXTURE, "--out", str(tmp_path), "--variants", "full", "no_bin_tokens",
-                   "--stage1-steps", "2", "--stage2-steps", "3", "--limit", "1", "--split", "train", "--jobs", "1"])
+    assert ablate(["--config", "tiny", "--data", FIXTURE, "--out", str(tmp_path), "--variants", "full", "no_bin_tokens",
+                   "--stage1-steps", "2", "--stage2-steps", "3", "--limit", "1", "--split", "train", "--jobs", "1"]) == 0
+    rows = json.loads((tmp_path / "ablations.json").read_text())
     assert [r["name"] for r in rows] == ["full", "no_bin_tokens"]
     for r in rows:
         assert r["train"]["stage1"]["step"] == 2 and r["train"]["stage2"]["step"] == 3

@@ -230,8 +230,9 @@ def test_overlapped_rollout_trains_on_every_batch_and_closes_cleanly(tmp_path):
     assert [int(r["env_steps"]) for r in rows] == [16, 32, 48]
     assert all(r["env_step_median_ms"] != "" for r in rows)  # the workers' own trial times came back
     assert load_refiner(out).bounds["panda"] == RESIDUAL
-    with pytest.raises(ValueError, match="--rollout must be one of"):
+    with pytest.raises(SystemExit) as e:
         train.main(args[:-4] + ["--rollout", "async", "--out", str(tmp_path / "no")])
+    assert e.value.code == 2 and not (tmp_path / "no").exists()
 
 
 def test_missing_refiner_checkpoint_is_a_clear_error(tmp_path):
@@ -318,7 +319,7 @@ def test_landscape_reproduces_the_verdicts_and_refuses_test_runs(tmp_path):
     assert set(res["fixed"]) == {"close +0.5", "open 0.5", "push 3 mm", "back 3 mm"}
     (tmp_path / "run.json").write_text(json.dumps({"split": "test"}))
     (tmp_path / "records.jsonl").write_text("")
-    with pytest.raises(SystemExit, match="test-split"):
+    with pytest.raises(ValueError, match="test-split"):
         main(["--run", str(tmp_path)])
 
 

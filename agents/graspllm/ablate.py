@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import Parser, about, int_at_least, make_folder, run
 
 # variant name -> config overrides (the paper's Table 3 rows and its bin-length study)
 VARIANTS: dict[str, dict] = {
@@ -89,28 +90,36 @@ def table(rows: list[dict]) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    from mg_env.datasets import load_dataset
+
+    from ..samples import SPLITS
+    from .config import CONFIGS
+
+    ap = Parser(description=__doc__)
     ap.add_argument("--data", required=True, help="dataset folder")
     ap.add_argument("--out", required=True, help="folder for the variants' checkpoints and scored runs")
-    ap.add_argument("--config", default="cpu", help="the recipe every variant starts from (tiny: tests)")
-    ap.add_argument("--split", default="test", help="split the variants are scored on")
-    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--stage1-steps", type=int, default=STAGE1_STEPS)
-    ap.add_argument("--stage2-steps", type=int, default=STAGE2_STEPS)
-    ap.add_argument("--limit", type=int, default=LIMIT, help="test samples per hand")
-    ap.add_argument("--jobs", type=int, default=2, help="variants at a time (one core each)")
+    ap.add_argument("--config", default="cpu", choices=sorted(CONFIGS),
+                    help="the recipe every variant starts from (tiny: tests)")
+    ap.add_argument("--split", default="test", choices=SPLITS, help="split the variants are scored on")
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS), help="variants to run")
+    ap.add_argument("--stage1-steps", type=int_at_least(1), default=STAGE1_STEPS, help="stage 1 steps per variant")
+    ap.add_argument("--stage2-steps", type=int_at_least(1), default=STAGE2_STEPS, help="stage 2 steps per variant")
+    ap.add_argument("--limit", type=int_at_least(1), default=LIMIT, help="test samples per hand")
+    ap.add_argument("--jobs", type=int_at_least(1), default=2, help="variants at a time (one core each)")
     a = ap.parse_args(argv)
+    with about("--data"):
+        load_dataset(a.data)
+    out = make_folder(a.out)
     with ThreadPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(lambda n: run_variant(n, a), a.variants))
-    out = Path(a.out)
     atomic_write_json(out / "ablations.json", rows)
     md = (f"Budget per variant: stage 1 {a.stage1_steps} steps, stage 2 {a.stage2_steps} steps (batch 8); "
           f"scored on {a.limit} {a.split}-split samples per hand of `{a.data}`.\n\n" + table(rows))
     (out / "ablations.md").write_text(md)
     print(md)
-    return rows
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

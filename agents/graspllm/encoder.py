@@ -12,15 +12,21 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn as nn
 
+from mg_env.cli import arg, int_at_least
+
 
 @dataclass
 class EncoderConfig:
-    n_points: int = 2048  # points read from the 8192 of an observation (a uniform subsample: the first n)
-    n_groups: int = 64  # FPS centres = point tokens handed to the LLM
-    group_size: int = 32  # kNN points per centre (n_groups * group_size ~ n_points covers the cloud)
-    width: int = 256  # token width (paper: 384)
-    depth: int = 4  # transformer blocks (Point-BERT: 12)
-    heads: int = 4
+    """The encoder's shape; its fields are also agents.graspllm.pretrain's flags (`arg`)."""
+
+    n_points: int = arg(2048, "points read from the 8192 of an observation (a uniform subsample: the first n)",
+                        type=int_at_least(1))
+    n_groups: int = arg(64, "FPS centres = point tokens handed to the LLM", type=int_at_least(1))
+    group_size: int = arg(32, "kNN points per centre (n_groups * group_size ~ n_points covers the cloud)",
+                          type=int_at_least(1))
+    width: int = arg(256, "token width (paper: 384)", type=int_at_least(1))
+    depth: int = arg(4, "transformer blocks (Point-BERT: 12)", type=int_at_least(1))
+    heads: int = arg(4, "attention heads (must divide width)", type=int_at_least(1))
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -11,7 +11,6 @@ object part from single tokens), next to the same probes on a randomly initialis
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import UsageError, int_at_least, make_folder, parser_from_dataclass, positive_float, run
 from mg_env.objects import list_objects, load_asset
 from mg_env.objects.primitives import PRIMITIVES
 
@@ -172,28 +172,33 @@ def load_encoder(path: str | Path) -> PointEncoder:
     return enc.eval().requires_grad_(False)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="outputs/encoder_cpu")
-    ap.add_argument("--minutes", type=float, default=15.0, help="time box (process CPU time is logged too)")
-    ap.add_argument("--max-steps", type=int, default=100_000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--save-every", type=int, default=100)
-    for k, v in EncoderConfig().to_dict().items():
-        ap.add_argument(f"--{k.replace('_', '-')}", type=int, default=v)
+def main(argv: list[str] | None = None) -> int:
+    ap = parser_from_dataclass(EncoderConfig, description=__doc__)  # the encoder's shape: its own fields
+    ap.add_argument("--out", default="outputs/encoder_cpu", help="encoder folder (also holds the resumable state)")
+    ap.add_argument("--minutes", type=positive_float, default=15.0, help="time box (process CPU time is logged too)")
+    ap.add_argument("--max-steps", type=int_at_least(1), default=100_000, help="optimiser steps, upper bound")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="torch, augmentation and probe seed")
+    ap.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads (1: the machine is shared)")
+    ap.add_argument("--save-every", type=int_at_least(1), default=100, help="steps between resumable states")
     ap.add_argument("--probe-only", action="store_true", help="only (re)run the probes of the saved encoder")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if args.width % args.heads:
+        raise UsageError(f"--heads {args.heads} must divide --width {args.width}")
+    if max(args.n_groups, args.group_size) > args.n_points:
+        raise UsageError(f"--n-groups and --group-size must be <= --n-points ({args.n_points})")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     out = Path(args.out)
     if args.probe_only:
+        if not (out / "encoder.json").is_file():
+            raise UsageError(f"--probe-only: {out} holds no saved encoder (encoder.json); --out names its folder")
         res = {"probe_pretrained": probe(load_encoder(out), args.seed),
                "probe_random_init": probe(PointEncoder(EncoderConfig(**json.loads((out / "encoder.json").read_text()))).eval(), args.seed)}
         prev = json.loads((out / "pretrain.json").read_text()) if (out / "pretrain.json").exists() else {}
         atomic_write_json(out / "pretrain.json", {**prev, **res})
         print(json.dumps(res, indent=1))
-        return
+        return 0
+    make_folder(out)
     cfg = EncoderConfig(**{k: getattr(args, k) for k in EncoderConfig().to_dict()})
     enc, dec = PointEncoder(cfg), MAEDecoder(cfg)
     opt = torch.optim.AdamW([*enc.parameters(), *dec.parameters()], lr=LR, weight_decay=0.05)
@@ -242,7 +247,13 @@ def main() -> None:
     atomic_write_json(out / "pretrain.json", result)
     atomic_write_json(out / "pretrain_log.json", log)
     print(json.dumps(result, indent=1))
+    return 0
+
+
+def cli() -> None:
+    """Console entry point `mg-pretrain-encoder`."""
+    raise SystemExit(run(main))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

@@ -14,7 +14,6 @@ encoder outputs are cached (one encoder pass per object). A resumable state is w
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -25,9 +24,10 @@ import torch
 from tqdm import tqdm
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import Parser, about, make_folder, run
 
 from ..base import parse_agent_args
-from .config import get_config
+from .config import CONFIGS, get_config
 from .data import collate, encode_objects
 from .model import GraspLLM
 
@@ -203,16 +203,34 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
     return summary
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="cpu", help="tiny | cpu | paper")
+def main(argv: list[str] | None = None) -> int:
+    from mg_env.datasets import load_dataset
+    from mg_env.hands import get_hand
+
+    ap = Parser(description=__doc__)
+    ap.add_argument("--config", default="cpu", choices=sorted(CONFIGS), help="the recipe (agents.graspllm.config)")
     ap.add_argument("--data", required=True, help="dataset folder (mg_env.datasets layout)")
     ap.add_argument("--out", required=True, help="checkpoint folder (also holds the resumable state)")
     ap.add_argument("--hands", nargs="*", default=None, help="train on these hands only (-split models)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override config fields")
-    args = ap.parse_args()
-    train(args.config, args.data, args.out, args.hands, parse_agent_args(args.set))
+    args = ap.parse_args(argv)
+    overrides = parse_agent_args(args.set, flag="--set")
+    with about("--set"):
+        get_config(args.config, **overrides)
+    with about("--hands"):
+        for h in args.hands or []:
+            get_hand(h)
+    with about("--data"):
+        load_dataset(args.data)
+    make_folder(args.out)
+    train(args.config, args.data, args.out, args.hands, overrides)
+    return 0
+
+
+def cli() -> None:
+    """Console entry point `mg-train-graspllm`."""
+    raise SystemExit(run(main))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

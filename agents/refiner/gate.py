@@ -18,7 +18,6 @@ threshold with the highest val success is stored in the gate's config (`gate_thr
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -29,6 +28,7 @@ import torch
 from torch import nn
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import UsageError, arg, float_in, int_at_least, make_folder, parser_from_dataclass, positive_float, run
 from mg_env.grasp import Grasp
 from mg_env.objects import load_asset
 
@@ -38,14 +38,15 @@ from .policy import WIDTH, ProposalNet
 
 @dataclass
 class GateArgs:
-    runs: tuple[str, ...] = ()  # agents.evaluate folders of the base agent on train objects
-    out: str = "outputs/gate"
-    holdout: float = 0.2  # share of the train OBJECTS held out to pick the epoch (never the val/test split);
-    # 0: the fit loss picks it
-    epochs: int = 300  # full-batch epochs; the held-out loss picks the best one (a few hundred samples overfit fast)
-    lr: float = 1e-3  # Adam, the refiner's rate
-    weight_decay: float = 1e-4  # mild: the features are O(1)
-    seed: int = 0
+    runs: tuple[str, ...] = arg((), "agents.evaluate folders of the base agent on train objects", required=True)
+    out: str = arg("outputs/gate", "checkpoint folder (gate.pt, config.json)")
+    holdout: float = arg(0.2, "share of the train OBJECTS held out to pick the epoch (never the val/test split); "
+                              "0: the fit loss picks it", type=float_in(0.0, 1.0, open_hi=True))
+    epochs: int = arg(300, "full-batch epochs; the held-out loss picks the best one (a few hundred samples overfit "
+                           "fast)", type=int_at_least(1))
+    lr: float = arg(1e-3, "Adam, the refiner's rate", type=positive_float)
+    weight_decay: float = arg(1e-4, "mild: the features are O(1)", type=float_in(0.0))
+    seed: int = arg(0, "torch and the held-out objects", type=int_at_least(0))
 
 
 class HoldGate(nn.Module):
@@ -174,23 +175,28 @@ def stored_threshold(path: str | Path) -> float | None:
     return json.loads(cfg.read_text()).get("gate_threshold") if cfg.exists() else None
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    d = GateArgs()
-    ap.add_argument("--runs", nargs="+", required=True, help="agents.evaluate folders of the base agent on train objects")
-    ap.add_argument("--out", default=d.out)
+def check_runs(flag: str, runs: list[str]) -> None:
+    for run in runs:
+        if not (Path(run) / "records.jsonl").is_file():
+            raise UsageError(f"{flag}: {run} has no records.jsonl (not an agents.evaluate output folder)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = parser_from_dataclass(GateArgs, description=__doc__)
     ap.add_argument("--select", nargs=2, metavar=("BASE_RUN", "REFINED_RUN"), help="val runs to pick the threshold on")
-    for k in ("holdout", "epochs", "lr", "weight_decay", "seed"):
-        ap.add_argument(f"--{k.replace('_', '-')}", type=type(getattr(d, k)), default=getattr(d, k))
-    a = ap.parse_args()
-    select = vars(a).pop("select")
-    summary = train_gate(GateArgs(**{**vars(a), "runs": tuple(a.runs)}))
+    a = vars(ap.parse_args(argv))
+    select = a.pop("select")
+    check_runs("--runs", a["runs"])
+    check_runs("--select", select or [])
+    make_folder(a["out"])
+    summary = train_gate(GateArgs(**{**a, "runs": tuple(a["runs"])}))
     if select:
-        summary["selection"] = select_threshold(load_gate(a.out), *select)
+        summary["selection"] = select_threshold(load_gate(a["out"]), *select)
         summary["gate_threshold"] = summary["selection"]["gate_threshold"]
-        atomic_write_json(Path(a.out) / "config.json", summary)
+        atomic_write_json(Path(a["out"]) / "config.json", summary)
     print(json.dumps(summary, indent=1))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

@@ -18,7 +18,6 @@ more frequent. Never run it on the test split: it is a diagnosis, and test is fo
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import Parser, UsageError, about, float_in, int_at_least, make_folder, run
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
@@ -79,24 +79,31 @@ def probe_hand(hand: str, records: list[dict], k: int, sigma: float, seed: int) 
     }
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
     ap.add_argument("--run", required=True, help="an agents.evaluate output folder (records.jsonl) of a train or val split")
-    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
-    ap.add_argument("--per-hand", type=int, default=50, help="records per hand (the first ones)")
-    ap.add_argument("--k", type=int, default=8, help="random residuals per proposal")
-    ap.add_argument("--sigma", type=float, default=0.1, help="their std per residual dimension: 0.1 = 3 mm, "
+    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"], help="hands probed")
+    ap.add_argument("--per-hand", type=int_at_least(1), default=50, help="records per hand (the first ones)")
+    ap.add_argument("--k", type=int_at_least(1), default=8, help="random residuals per proposal")
+    ap.add_argument("--sigma", type=float_in(0.0), default=0.1, help="their std per residual dimension: 0.1 = 3 mm, "
                     "1.4 deg, 0.03 rad of closure (the refiner's initial exploration)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="the random residuals' seed")
+    ap.add_argument("--out", default="", help="write the figures here (JSON)")
     a = ap.parse_args(argv)
-    run = Path(a.run)
-    spec = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    folder = Path(a.run)
+    if not (folder / "records.jsonl").is_file():
+        raise UsageError(f"--run: {folder} has no records.jsonl (not an agents.evaluate output folder)")
+    spec = json.loads((folder / "run.json").read_text()) if (folder / "run.json").exists() else {}
     if spec.get("split") == "test":
-        raise SystemExit(f"{run}: a test-split run; the landscape is a diagnosis for train or val runs")
-    records = read_records(run / "records.jsonl")
+        raise UsageError(f"--run: {folder} is a test-split run; the landscape is a diagnosis for train or val runs")
+    with about("--hands"):
+        for h in a.hands:
+            get_hand(h)
+    if a.out:
+        make_folder(Path(a.out).parent)
+    records = read_records(folder / "records.jsonl")
     out = {"command": "python -m agents.refiner.landscape " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "run": str(run), "k": a.k, "sigma": a.sigma, "hands": {}}
+           "run": str(folder), "k": a.k, "sigma": a.sigma, "hands": {}}
     for hand in a.hands:
         mine = [r for r in records if r["hand"] == hand][: a.per_hand]
         if mine:
@@ -108,4 +115,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

@@ -20,12 +20,11 @@ what `--resume` continues from). Progress bar: success rate and env-steps/s.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
 import time
-from dataclasses import MISSING, asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import gymnasium as gym
@@ -33,85 +32,131 @@ import numpy as np
 import torch
 
 from mg_env.cache import atomic_write_json
+from mg_env.cli import (UsageError, about, arg, float_in, int_at_least, make_folder, parser_from_dataclass,
+                        positive_float, run)
 
-from ..base import Agent, make_agent
+from ..base import Agent, agent_class, make_agent
 from ..samples import load_samples
 from .env import REWARD, RefineEnv, RewardWeights
-from .features import parse_bounds, residual_bounds
+from .features import hand_index, parse_bounds, residual_bounds
 from .policy import RefinerPolicy
+
+
+ROLLOUTS = ("workers", "lockstep", "overlap")  # Args.rollout
 
 
 @dataclass
 class Args:
-    out: str = "runs/refiner"
-    dataset: str = "datasets/multigraspset_v0h"  # the base agents' data (retrieval's index, the cvae's training set)
-    bases: list[str] = field(default_factory=lambda: ["retrieval"])  # one picked at random per episode;
-    # NAME or NAME:{json options}, e.g. 'reference:{"shift": 0.02, "axis": 1}' (the tests' spoiled agent)
-    # (retrieval, cvae: deterministic given the object, so their proposals are cached per object)
-    cvae_checkpoint: str = ""  # folder of a trained cvae, when "cvae" is a base
-    hands: list[str] = field(default_factory=lambda: ["allegro", "shadow", "panda"])
-    objects: list[str] = field(default_factory=list)  # train on these instead (tests: one primitive)
-    n_objects: int = 264  # train objects (at most the 260 of the 13 categories; the 4 primitives are not
-    # drawn: choose_objects' round robin). Loading one costs ~10 ms per process once its
-    # CoACD hulls are on disk (the first computation, 2-30 s, happens once per machine)
-    instructions_per_object: int = 8  # each episode asks one of up to this many of the object's train
-    # requests (for the episode's hand), as the evaluation asks: ~2 K distinct proposals per hand, each
-    # proposed once (~40 ms). 0: the empty instruction (one proposal per object and hand, as refiner_v0h
-    # and refiner_v1 were trained: refiner_v1 memorised its 64 proposals per hand, docs/refiner.md)
-    bounds: list[str] = field(default_factory=list)  # HAND.FIELD=VALUE overrides of features.RESIDUAL, e.g.
-    # panda.position=0.06 (stored with the checkpoint; the refined agent applies the same scale)
-    leave_one_out: bool = False  # retrieval never proposes an object's own grasps, so the refiner can
-    # train on objects of retrieval's index (v1 holds every train object: none is left to exclude)
-    seed: int = 0
+    out: str = arg("runs/refiner", "output folder (policy, config, log, curve, resumable state)")
+    dataset: str = arg("datasets/multigraspset_v0h", "the base agents' data (retrieval's index, the cvae's "
+                       "training set) and the source of each object's train-split requests")
+    bases: list[str] = arg(["retrieval"], "base agents, one picked at random per episode: NAME or NAME:{json "
+                           "options}, e.g. 'reference:{\"shift\": 0.02, \"axis\": 1}' (the tests' spoiled agent); "
+                           "retrieval and cvae are deterministic given the object, so their proposals are cached "
+                           "per object")
+    cvae_checkpoint: str = arg("", "folder of a trained cvae, when 'cvae' is a base")
+    hands: list[str] = arg(["allegro", "shadow", "panda"], "hands trained (env i: hands[i %% len(hands)])")
+    objects: list[str] = arg([], "train on these objects instead (tests: one primitive)")
+    n_objects: int = arg(264, "train objects (at most the 260 of the 13 categories; the 4 primitives are not "
+                              "drawn: choose_objects' round robin). Loading one costs ~10 ms per process once its "
+                              "CoACD hulls are on disk (the first computation, 2-30 s, happens once per machine)",
+                         type=int_at_least(1))
+    instructions_per_object: int = arg(8, "each episode asks one of up to this many of the object's train requests "
+                                          "(for the episode's hand), as the evaluation asks: ~2 K distinct proposals "
+                                          "per hand, each proposed once (~40 ms). 0: the empty instruction (one "
+                                          "proposal per object and hand, as refiner_v0h and refiner_v1 were trained: "
+                                          "refiner_v1 memorised its 64 proposals per hand, docs/refiner.md)",
+                                       type=int_at_least(0))
+    bounds: list[str] = arg([], "HAND.FIELD=VALUE overrides of features.RESIDUAL, e.g. panda.position=0.06 "
+                                "(stored with the checkpoint; the refined agent applies the same scale)")
+    leave_one_out: bool = arg(False, "retrieval never proposes an object's own grasps, so the refiner can train "
+                                     "on objects of retrieval's index (v1 holds every train object: none is left "
+                                     "to exclude)")
+    seed: int = arg(0, "torch, object choice, requests, env resets", type=int_at_least(0))
     # --- PPO (CleanRL's continuous-action defaults unless said) -------------------------------------
-    init_std: float = 0.1  # exploration std of the residual's pre-tanh u at the start (policy.INIT_STD's reason)
-    num_envs: int = 3  # env processes; one per hand by default (2 cores: a third process fills the gaps)
-    rollout: str = "workers"  # "workers": each env process runs its episodes with a copy of the policy
-    # and the processes meet once per update (bench/refiner.py: the faster); "lockstep": one vector
-    # step per grasp, every process waits for the slowest trial of the step (heavy-tailed: 5-100 ms);
-    # "overlap": workers, with the PPO update running while the processes collect the next batch
-    # (`Overlapped`: that batch is sampled one update behind)
-    num_steps: int = 32  # grasps per env per update: 96 samples per update with 3 envs
-    update_epochs: int = 4
-    num_minibatches: int = 4
-    lr: float = 3e-4
-    clip_coef: float = 0.2
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0  # the Gaussian's std is learned; no bonus needed for a bandit of this size
-    max_grad_norm: float = 0.5
-    target_kl: float = 0.05  # stop an update's epochs early beyond this KL (small batches are noisy)
+    init_std: float = arg(0.1, "exploration std of the residual's pre-tanh u at the start (policy.INIT_STD's "
+                               "reason)", type=positive_float)
+    num_envs: int = arg(3, "env processes; one per hand by default (2 cores: a third process fills the gaps)",
+                        type=int_at_least(1))
+    rollout: str = arg("workers", "workers: each env process runs its episodes with a copy of the policy and the "
+                                  "processes meet once per update (bench/refiner.py: the faster); lockstep: one "
+                                  "vector step per grasp, every process waits for the slowest trial of the step "
+                                  "(heavy-tailed: 5-100 ms); overlap: workers, with the PPO update running while "
+                                  "the processes collect the next batch (`Overlapped`: that batch is sampled one "
+                                  "update behind)", choices=ROLLOUTS)
+    num_steps: int = arg(32, "grasps per env per update: 96 samples per update with 3 envs", type=int_at_least(1))
+    update_epochs: int = arg(4, "PPO epochs per update", type=int_at_least(1))
+    num_minibatches: int = arg(4, "minibatches per PPO epoch", type=int_at_least(1))
+    lr: float = arg(3e-4, "Adam's rate", type=positive_float)
+    clip_coef: float = arg(0.2, "PPO's ratio clip", type=positive_float)
+    vf_coef: float = arg(0.5, "value loss weight", type=float_in(0.0))
+    ent_coef: float = arg(0.0, "entropy bonus: the Gaussian's std is learned; no bonus needed for a bandit of "
+                               "this size", type=float_in(0.0))
+    max_grad_norm: float = arg(0.5, "gradient norm clip", type=positive_float)
+    target_kl: float = arg(0.05, "stop an update's epochs early beyond this KL (small batches are noisy)",
+                           type=positive_float)
     # --- reward (env.RewardWeights; --contact 0 --fit 0 --proposal 0 is success only) ---------------
-    contact: float = REWARD.contact
-    fit: float = REWARD.fit
-    penetration: float = REWARD.penetration
-    proposal: float = REWARD.proposal
+    contact: float = arg(REWARD.contact, "weight of the touching fingers' share (env.RewardWeights)",
+                         type=float_in(0.0))
+    fit: float = arg(REWARD.fit, "weight of the fit cost to the observed cloud (env.RewardWeights)",
+                     type=float_in(0.0))
+    penetration: float = arg(REWARD.penetration, "weight per cm of initial penetration (env.RewardWeights)",
+                             type=float_in(0.0))
+    proposal: float = arg(REWARD.proposal, "weight of the residual's size (env.RewardWeights)", type=float_in(0.0))
     # --- budget ---------------------------------------------------------------------------------
-    minutes: float = 60.0  # wall clock of the training loop (the issue's budget on this 2-core CPU)
-    total_steps: int = 1_000_000  # env steps, upper bound (minutes usually ends first)
-    checkpoint_every: int = 10  # updates
-    resume: bool = False
-    threads: int = 1  # torch threads of the learner (the env processes use the cores)
+    minutes: float = arg(60.0, "wall clock of the training loop (the issue's budget on this 2-core CPU)",
+                         type=positive_float)
+    total_steps: int = arg(1_000_000, "env steps, upper bound (minutes usually ends first)", type=int_at_least(1))
+    checkpoint_every: int = arg(10, "updates between checkpoints", type=int_at_least(1))
+    resume: bool = arg(False, "continue from OUT/state.pt (else an old train_log.csv there is replaced)")
+    threads: int = arg(1, "torch threads of the learner (the env processes use the cores)", type=int_at_least(1))
 
 
-def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in Args.__dataclass_fields__.values():
-        default = f.default if f.default_factory is MISSING else f.default_factory()
-        name = "--" + f.name.replace("_", "-")
-        if isinstance(default, list):
-            p.add_argument(name, nargs="+", default=default)
-        elif isinstance(default, bool):
-            p.add_argument(name, action="store_true", default=default)
-        else:
-            p.add_argument(name, type=type(default), default=default)
-    return Args(**vars(p.parse_args(argv)))
+def parse_args(argv: list[str] | None = None) -> Args:
+    return Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
 
 
 # --- the environments -------------------------------------------------------------------------
+def parse_base(spec: str) -> tuple[str, dict]:
+    """NAME or NAME:{json options} -> (NAME, options)."""
+    name, _, opts = spec.partition(":")
+    try:
+        kwargs = json.loads(opts) if opts else {}
+    except json.JSONDecodeError as e:
+        raise ValueError(f"base {spec!r}: the options after ':' are not valid JSON "
+                         f"({e.msg} at column {e.colno})") from None
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"base {spec!r}: the options after ':' must be a JSON object, "
+                         "e.g. 'reference:{\"shift\": 0.02}'")
+    return name, kwargs
+
+
+def check_args(args: Args) -> None:
+    """What the env processes would otherwise find out one by one, each with its own traceback."""
+    from mg_env.datasets import load_dataset
+    from mg_env.objects import list_objects
+
+    with about("--hands"):
+        for h in args.hands:
+            hand_index(h)
+    with about("--bases"):
+        names = [parse_base(b)[0] for b in args.bases]
+        for name in names:
+            agent_class(name)
+    if "cvae" in names and not args.cvae_checkpoint:
+        raise UsageError("--bases cvae needs --cvae-checkpoint FOLDER (python -m agents.train_cvae)")
+    with about("--bounds"):
+        parse_bounds(args.bounds)
+    unknown = sorted(set(args.objects) - set(list_objects()))
+    if unknown:
+        raise UsageError(f"--objects: unknown object(s) {unknown[:5]}; see mg_env.objects.list_objects()")
+    with about("--dataset"):
+        load_dataset(args.dataset)
+
+
 def make_base(spec: str, args: Args) -> Agent:
     """A base agent from NAME or NAME:{json options}; retrieval reads --dataset, cvae --cvae-checkpoint."""
-    name, _, opts = spec.partition(":")
-    kwargs = json.loads(opts) if opts else {}
+    name, kwargs = parse_base(spec)
     if name == "retrieval":  # its index: --dataset unless the spec names one ('retrieval:{"dataset": "D"}')
         return make_agent("retrieval", **{"dataset": args.dataset, "leave_out_query": args.leave_one_out, **kwargs})
     if name == "cvae":
@@ -136,7 +181,6 @@ def train_objects(args: Args) -> list[str]:
     return sorted(pool[: args.n_objects])
 
 
-ROLLOUTS = ("workers", "lockstep", "overlap")  # Args.rollout
 BATCH_KEYS = ("points", "state", "u", "logp", "value", "reward")  # one PPO sample: what both collectors store
 
 
@@ -402,16 +446,14 @@ def plot_curve(out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     args = parse_args(argv)
-    if args.rollout not in ROLLOUTS:
-        raise ValueError(f"--rollout must be one of {list(ROLLOUTS)}, got {args.rollout!r}")
+    check_args(args)
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(args.out)
     objects = train_objects(args)
     policy = RefinerPolicy(init_std=args.init_std)
     opt = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
@@ -469,5 +511,10 @@ def main(argv=None) -> int:
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-train-refiner`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))
