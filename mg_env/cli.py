@@ -7,9 +7,9 @@ entry point (pyproject.toml) also has `cli()`, which does the same. A CleanRL-st
 keeps its `Args` dataclass as the one declaration (`arg` fields, `parser_from_dataclass`).
 
 A user's mistake is one line on stderr naming the flag or field and what is allowed, with exit code
-2 (argparse's own convention): a usage error of the parser, an OSError (a missing file, a folder we
-may not write), or a ValueError raised by the project's own checks (mg_env, agents, dataset_tools
-name the field and the allowed values). `about(flag)` puts the flag's name in front of such an error.
+2 (argparse's own convention): a usage error of the parser, a UsageError, an OSError (a missing
+file, a folder we may not write), or a ValueError raised by the project's own checks (mg_env, agents,
+dataset_tools name the field and the allowed values). `about(flag)` puts the flag's name in front of such an error.
 A bug still shows its traceback: any other exception, and a ValueError raised inside a library we
 call (numpy, torch, json ...). `MG_ENV_DEBUG=1` shows the traceback of a user error too.
 """
@@ -162,7 +162,7 @@ def _raised_by_us(e: BaseException) -> bool:
 
 def is_user_error(e: BaseException) -> bool:
     """A user's mistake (printed in one line) rather than a bug (shown with its traceback)."""
-    return isinstance(e, OSError) or (isinstance(e, ValueError) and _raised_by_us(e))
+    return isinstance(e, (OSError, UsageError)) or (isinstance(e, ValueError) and _raised_by_us(e))
 
 
 def message(e: BaseException) -> str:
