@@ -421,13 +421,10 @@ def refresh_manifest_card(root: Path) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
+    from mg_env.cli import Parser, UsageError
 
-    from mg_env.cli import UsageError
-
-    p = argparse.ArgumentParser(prog="python -m dataset_tools.card",
-                                description="Rewrite the card (README.md, pairs.csv, parts.csv) of dataset folders "
-                                            "from their stats.json, and README.md's checksum in their manifest.")
+    p = Parser(description="Rewrite the card (README.md, pairs.csv, parts.csv) of dataset folders "
+                           "from their stats.json, and README.md's checksum in their manifest.")
     p.add_argument("dirs", nargs="+", type=Path, help="dataset folders (each with a stats.json)")
     a = p.parse_args(argv)
     for root in a.dirs:
@@ -441,8 +438,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     from mg_env.cli import run
 
-    sys.exit(run(main))
+    raise SystemExit(run(main))

@@ -22,7 +22,6 @@ problem, and what to do about it. Each import prints its size, volume, density, 
 """
 from __future__ import annotations
 
-import argparse
 import math
 import re
 import sys
@@ -31,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from mg_env.cli import Parser, float_in, positive_float, run
 
 MESH_EXTS = {".obj", ".stl", ".glb", ".gltf", ".ply", ".off"}
 UNITS = {"mm": 0.001, "cm": 0.01, "m": 1.0}
@@ -423,29 +424,22 @@ def summary(meta: dict) -> str:
     ])
 
 
-def _positive_float(s: str) -> float:
-    v = float(s)
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {s}")
-    return v
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.import_mesh", description=__doc__.split("\n\n")[0])
+    ap = Parser(description=__doc__.split("\n\n")[0])
     ap.add_argument("path", help="mesh file (OBJ/STL/GLB/GLTF/PLY/OFF) or folder with one file per part")
-    ap.add_argument("--category", required=True)
+    ap.add_argument("--category", required=True, help="a category of mg_env.objects (its parts, density) or a new name")
     ap.add_argument("--parts", nargs="+", default=None, help="part names to import, in label order")
     ap.add_argument("--units", default="m", choices=sorted(UNITS), help="unit of the file's coordinates")
     size = ap.add_mutually_exclusive_group()
-    size.add_argument("--scale", type=_positive_float, default=1.0, help="extra factor after --units")
-    size.add_argument("--target-size", type=_positive_float, default=None,
+    size.add_argument("--scale", type=positive_float, default=1.0, help="extra factor after --units")
+    size.add_argument("--target-size", type=float_in(*SIZE_RANGE), default=None,
                       help="scale so that the largest extent is this many metres (e.g. 0.12)")
     ap.add_argument("--up", default="auto", choices=UP_AXES,
                     help="the file's up axis, turned to +z (auto: y for GLB/GLTF as glTF specifies, else z)")
     mass = ap.add_mutually_exclusive_group()
-    mass.add_argument("--density", type=float, default=None,
+    mass.add_argument("--density", type=float_in(*DENSITY_RANGE), default=None,
                       help=f"kg/m^3, {DENSITY_RANGE[0]:g}-{DENSITY_RANGE[1]:g} (default: the category's)")
-    mass.add_argument("--mass", type=float, default=None, help="kg; the density becomes mass / volume")
+    mass.add_argument("--mass", type=positive_float, default=None, help="kg; the density becomes mass / volume")
     ap.add_argument("--allow-pieces", action="store_true", help="import an object of disconnected pieces")
     ap.add_argument("--library", default=None, help="library folder (default $MG_ENV_LIBRARY or the cache)")
     ap.add_argument("--id", dest="object_id", default=None, help="object id: lower-case letters, digits, _")
@@ -455,13 +449,9 @@ def main(argv: list[str] | None = None) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", MeshImportWarning)
-        try:
-            oid = import_mesh(a.path, a.category, a.parts, a.units, a.library, a.object_id, a.density,
-                              a.overwrite, scale=a.scale, up=a.up, target_size=a.target_size, mass=a.mass,
-                              allow_pieces=a.allow_pieces)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        oid = import_mesh(a.path, a.category, a.parts, a.units, a.library, a.object_id, a.density,
+                          a.overwrite, scale=a.scale, up=a.up, target_size=a.target_size, mass=a.mass,
+                          allow_pieces=a.allow_pieces)
     for w in caught:
         if issubclass(w.category, MeshImportWarning):
             print(f"warning: {w.message}", file=sys.stderr)
@@ -472,5 +462,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-import-mesh`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

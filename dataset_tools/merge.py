@@ -10,15 +10,14 @@ The merge does not re-judge: merge only folders judged by the same test (`datase
 """
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
+from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 from mg_env.datasets import write_parquet
 
-from .build import BUILD_FILE, finalize, shard_name, shard_path, shard_rows
+from .build import BUILD_FILE, _check_out, finalize, shard_name, shard_path, shard_rows
 
 HANDS = ("allegro", "shadow", "panda")
 
@@ -46,7 +45,7 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
                 (out / "shards" / (name + ".tmp")).replace(out / "shards" / name)
             taken[o] = str(src)
     if not taken:
-        raise SystemExit("merge: no object is finished for all hands in the sources")
+        raise ValueError(f"merge: no object is finished for all hands {list(hands)} in the sources")
     objects = sorted(taken)
     request = {"hands": list(hands), "objects": objects, "seed": seed, "merged_from": sorted(set(taken.values())),
                "object_sources": taken}
@@ -54,16 +53,27 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
     return finalize(out, objects, list(hands), seed, request=request)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.merge", description=__doc__.split("\n")[0])
-    ap.add_argument("sources", nargs="+")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--seed", type=int, default=0, help="seed of the conversations")
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__.split("\n")[0])
+    ap.add_argument("sources", nargs="+",
+                    help="dataset folders with finished shards (the first that has an object wins)")
+    ap.add_argument("--out", required=True, help="the merged dataset's folder: new, empty, or a dataset of this tool")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the conversations")
     a = ap.parse_args(argv)
+    for src in a.sources:
+        if not (Path(src) / "shards").is_dir():
+            raise UsageError(f"sources: {src} is not a dataset folder (no shards/)")
+    _check_out(Path(a.out))
+    make_folder(a.out)
     stats = merge(a.sources, a.out, seed=a.seed)
     print(json.dumps(stats["per_hand"], indent=1))
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-merge`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run(main))

@@ -8,9 +8,7 @@ a determinism bug. Writes DIR/recheck.json and prints a table.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +17,7 @@ from tqdm import tqdm
 from mg_env.cache import atomic_write_json
 from mg_env.grasp import Grasp
 from mg_env.envs.grasp_env import MultiGraspEnv
-from mg_env.cli import int_at_least
+from mg_env.cli import Parser, about, int_at_least, run
 from mg_env.datasets import load_dataset
 
 
@@ -57,16 +55,14 @@ def recheck(root: str | Path, per_hand: int = 20, seed: int = 0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.recheck", description=__doc__.splitlines()[0])
-    ap.add_argument("root", type=Path)
+    ap = Parser(description=__doc__)
+    ap.add_argument("root", type=Path, help="a finished dataset folder (dataset_tools.build output)")
     ap.add_argument("--per-hand", type=int_at_least(1), default=20, help="grasps re-simulated per hand")
-    ap.add_argument("--seed", type=int_at_least(0), default=0)
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="which grasps are sampled")
     a = ap.parse_args(argv)
-    try:
-        res = recheck(a.root, a.per_hand, a.seed)
-    except (FileNotFoundError, ValueError) as e:  # not a (finished, unchanged) dataset
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    with about("root"):  # not a (finished, unchanged) dataset
+        load_dataset(a.root)
+    res = recheck(a.root, a.per_hand, a.seed)
     print(f"{'hand':8s} {'sample':>6s} {'success':>8s}")
     for hand, r in res.items():
         print(f"{hand:8s} {r['n']:6d} {r['success']:8.2f}")
@@ -74,5 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-recheck`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

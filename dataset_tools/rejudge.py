@@ -11,13 +11,13 @@ are skipped.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from collections import Counter
 from pathlib import Path
 
-from .build import BUILD_FILE, finalize, grasp_row, shard_name, shard_rows
+from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
+
+from .build import BUILD_FILE, _check_out, finalize, grasp_row, shard_name, shard_rows
 from .merge import HANDS, complete_objects
 
 
@@ -71,7 +71,8 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
     hands = shard_hands(src)
     complete = [o for o in complete_objects(src, hands) if objects is None or o in objects]
     if not complete:
-        raise SystemExit(f"rejudge: {src} has no object with finished shards for all of {hands}")
+        raise ValueError(f"rejudge: {src} has no object with finished shards for all of {hands}"
+                         f"{' among ' + str(objects) if objects else ''}")
     pairs = [(o, h) for o in complete for h in hands]
     (dst / "shards").mkdir(parents=True, exist_ok=True)
     src_build = json.loads((src / BUILD_FILE).read_text()) if (src / BUILD_FILE).exists() else {}
@@ -107,19 +108,25 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
     return summary
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.rejudge", description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__.split("\n")[0])
     ap.add_argument("src", help="a dataset folder with finished shards")
     ap.add_argument("--out", required=True, help="where the re-judged dataset is written")
     ap.add_argument("--objects", nargs="+", default=None, help="only these objects (default: every complete one)")
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int_at_least(1), default=1, help="processes (one shard each at a time)")
     a = ap.parse_args(argv)
     if not (Path(a.src) / "shards").is_dir():
-        print(f"rejudge: {a.src} is not a dataset folder (no shards/)", file=sys.stderr)
-        return 2
+        raise UsageError(f"src: {a.src} is not a dataset folder (no shards/)")
+    _check_out(Path(a.out))
+    make_folder(a.out)
     print(json.dumps(rejudge(a.src, a.out, a.objects, a.workers), indent=1))
     return 0
 
 
+def cli() -> None:
+    """Console entry point `mg-rejudge`."""
+    raise SystemExit(run(main))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run(main))

@@ -11,6 +11,7 @@ import pytest
 
 from dataset_tools import build as B
 from dataset_tools import recheck as R
+from mg_env.cli import run
 from mg_env.datasets import load_dataset, read_rows
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
@@ -34,7 +35,7 @@ def _copy(src, tmp_path):
 
 def _one_line_error(capsys):
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    assert ": error: " in err and err.count("\n") == 1 and "Traceback" not in err, err
     return err
 
 
@@ -55,17 +56,17 @@ def test_recheck_bad_per_hand(capsys, per_hand):
 
 
 def test_user_errors_print_one_line(tmp_path, capsys):
-    assert B.main(["--hands", "pandaa", "--object-ids", "cube_4cm", "--out", str(tmp_path / "a")]) == 2
+    assert run(B.main, ["--hands", "pandaa", "--object-ids", "cube_4cm", "--out", str(tmp_path / "a")]) == 2
     assert "unknown hand(s) ['pandaa']" in _one_line_error(capsys)
-    assert B.main(["--hands", "panda", "--object-ids", "cube_5cm", "--out", str(tmp_path / "a")]) == 2
+    assert run(B.main, ["--hands", "panda", "--object-ids", "cube_5cm", "--out", str(tmp_path / "a")]) == 2
     assert "unknown object(s) ['cube_5cm']" in _one_line_error(capsys)
     f = tmp_path / "file.txt"
     f.write_text("mine")
-    assert B.main(TINY + ["--out", str(f)]) == 2
+    assert run(B.main, TINY + ["--out", str(f)]) == 2
     assert "is a file" in _one_line_error(capsys) and f.read_text() == "mine"
-    assert B.main(["--hands", "panda", "--objects", "100000", "--out", str(tmp_path / "a")]) == 2
+    assert run(B.main, ["--hands", "panda", "--objects", "100000", "--out", str(tmp_path / "a")]) == 2
     assert "the library has only" in _one_line_error(capsys)
-    assert R.main([str(tmp_path)]) == 2
+    assert run(R.main, [str(tmp_path)]) == 2
     assert "not a finished dataset" in _one_line_error(capsys)
     assert not (tmp_path / "a").exists()
 
@@ -75,7 +76,7 @@ def test_foreign_folder_is_not_overwritten(tmp_path, capsys):
     mine.mkdir()
     (mine / "README.md").write_text("my notes")
     (mine / "stats.json").write_text("{}")
-    assert B.main(TINY + ["--out", str(mine)]) == 2
+    assert run(B.main, TINY + ["--out", str(mine)]) == 2
     assert "not a dataset of dataset_tools.build" in _one_line_error(capsys)
     assert sorted(p.name for p in mine.iterdir()) == ["README.md", "stats.json"]
     assert (mine / "README.md").read_text() == "my notes"
@@ -88,7 +89,7 @@ def test_second_writer_is_refused(tmp_path, capsys):
         fcntl.flock(held, fcntl.LOCK_EX)
         held.write("pid 12345 since now\n")
         held.flush()
-        assert B.main(TINY + ["--out", str(out)]) == 2
+        assert run(B.main, TINY + ["--out", str(out)]) == 2
         assert "is being written by another build (pid 12345" in _one_line_error(capsys)
     assert not (out / "shards").exists()
 
@@ -126,7 +127,7 @@ def test_build_killed_in_final_merge_is_not_a_dataset(tiny, tmp_path, monkeypatc
     assert (out / "grasps.parquet").exists() and not (out / "manifest.json").exists()
     with pytest.raises(FileNotFoundError, match="no manifest.json: not a finished dataset"):
         load_dataset(out)
-    assert R.main([str(out)]) == 2
+    assert run(R.main, [str(out)]) == 2
     assert "interrupted build" in _one_line_error(capsys)
     assert B.main(TINY + ["--out", str(out)]) == 0  # the same command finishes it
     assert len(load_dataset(out).conversations) == len(load_dataset(tiny).conversations)
@@ -161,11 +162,11 @@ def test_dataset_from_before_manifests_loads_with_a_warning_and_checked_counts(t
 def test_other_parameters_refused_unless_force(tiny, tmp_path, capsys):
     out = _copy(tiny, tmp_path)
     before = (out / "grasps.parquet").read_bytes()
-    assert B.main(TINY + ["--out", str(out), "--seed", "1"]) == 2
+    assert run(B.main, TINY + ["--out", str(out), "--seed", "1"]) == 2
     assert "seed: dataset 0, now 1" in _one_line_error(capsys)
-    assert B.main(["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "2", "--out", str(out)]) == 2
+    assert run(B.main, ["--hands", "panda", "--object-ids", "cube_4cm", "--grasps-per-object", "2", "--out", str(out)]) == 2
     assert "grasps_per_object: dataset 1, now 2" in _one_line_error(capsys)
-    assert B.main(TINY + ["--out", str(out), "--panda-candidates-factor", "3"]) == 2
+    assert run(B.main, TINY + ["--out", str(out), "--panda-candidates-factor", "3"]) == 2
     assert "params" in _one_line_error(capsys)
     assert (out / "grasps.parquet").read_bytes() == before
     assert B.main(TINY + ["--out", str(out), "--seed", "1", "--force"]) == 0

@@ -5,6 +5,7 @@ import trimesh
 
 import mg_env.objects as O
 from dataset_tools.import_mesh import import_mesh, main
+from mg_env.cli import run
 from mg_env.objects import parts as P
 
 
@@ -101,7 +102,7 @@ def test_cli(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.startswith("imported mug_cli") and "pieces    1" in out
     assert (lib / "mug_cli" / "meta.json").exists()
-    assert main([str(folder), "--category", "mug", "--units", "mm", "--library", str(lib), "--id", "mug_cli"]) == 2
+    assert run(main, [str(folder), "--category", "mug", "--units", "mm", "--library", str(lib), "--id", "mug_cli"]) == 2
     assert "already exists" in capsys.readouterr().err
 
 
@@ -298,5 +299,5 @@ def test_id_that_sanitises_to_something_else_is_rejected(tmp_path, capsys):
     for bad in ("...", "My Mug", "mug-2", "Mug_2"):
         with pytest.raises(ValueError, match="is not a valid id"):
             import_mesh(path, category="mug", object_id=bad)
-    assert main([str(path), "--category", "mug", "--id", "..."]) == 2
+    assert run(main, [str(path), "--category", "mug", "--id", "..."]) == 2
     assert capsys.readouterr().err.count("\n") == 1

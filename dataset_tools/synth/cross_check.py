@@ -13,6 +13,9 @@ directions on perturbed reference grasps.
 """
 from __future__ import annotations
 
+from pathlib import Path
+
+from mg_env.cli import Parser, about, make_folder, run
 from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.grasp import Grasp
 from mg_env.protocols import failure_kind
@@ -89,23 +92,26 @@ def card_lines(per_hand: dict) -> list[str]:
     return lines + [""]
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Re-judge a finished dataset's grasps in the second engine and print the agreement per hand
     (the same verdicts a `--cross-check` build stores: same grasps, a fresh state per trial)."""
-    import argparse
     import json
 
     from tqdm import tqdm
 
     from mg_env.datasets import load_dataset
 
-    ap = argparse.ArgumentParser(prog="python -m dataset_tools.synth.cross_check", description=main.__doc__.split("\n")[0])
-    ap.add_argument("dataset")
-    ap.add_argument("--engine", choices=CROSS_CHECK_ENGINES, default="mujoco")
+    ap = Parser(description=main.__doc__.split("\n")[0])
+    ap.add_argument("dataset", help="a finished dataset folder")
+    ap.add_argument("--engine", choices=CROSS_CHECK_ENGINES, default="mujoco", help="the second judge")
     ap.add_argument("--out", default=None, help="write the per-grasp verdicts and the agreement here (JSON)")
     a = ap.parse_args(argv)
+    with about("dataset"):
+        ds = load_dataset(a.dataset)
+    if a.out:
+        make_folder(Path(a.out).parent)
     rows = [{"grasp_id": g.grasp_id, "hand": g.hand, "object_id": g.object_id, "grasp": g.vector.tolist()}
-            for g in load_dataset(a.dataset).grasps]
+            for g in ds.grasps]
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
         groups.setdefault((r["hand"], r["object_id"]), []).append(r)
@@ -122,4 +128,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))
