@@ -10,7 +10,6 @@ bench/results/agents.json.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -20,6 +19,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from mg_env.cli import Parser, int_at_least, run  # noqa: E402 - after the checkout is on the path
 
 
 def obs_for(hand: str, object_id: str = "mug_000") -> dict:
@@ -31,16 +32,16 @@ def obs_for(hand: str, object_id: str = "mug_000") -> dict:
             "hand": list(HANDS).index(hand), "object": object_id, "instruction": "Grasp the mug by its handle."}
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     import torch
 
     from agents.base import make_agent
 
-    p = argparse.ArgumentParser()
-    p.add_argument("--dataset", default=str(ROOT / "tests" / "fixtures" / "synth_dataset"))
-    p.add_argument("--split", default="all")
-    p.add_argument("--cvae-checkpoint", default=None)
-    p.add_argument("--repeats", type=int, default=5)
+    p = Parser(description=__doc__)
+    p.add_argument("--dataset", default=str(ROOT / "tests" / "fixtures" / "synth_dataset"), help="retrieval's data")
+    p.add_argument("--split", default="all", help="the split retrieval indexes")
+    p.add_argument("--cvae-checkpoint", default=None, help="also time this cvae checkpoint")
+    p.add_argument("--repeats", type=int_at_least(1), default=5, help="acts per agent and hand")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     agents = {"random": {}, "far": {}, "retrieval": {"dataset": a.dataset, "split": a.split}, "synthesis": {}}
@@ -67,4 +68,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

@@ -10,7 +10,6 @@ The dataset build's `--cross-check` sees only PhysX-accepted grasps; this sees b
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mg_env import Grasp
+from mg_env.cli import Parser, int_at_least, positive_float, run
 from mg_env.engines.mujoco import MujocoConfig, MujocoScene
 from mg_env.engines.physx import GraspScene
 from mg_env.hands import HANDS
@@ -48,13 +48,14 @@ def verdicts(scene, grasps: list[Grasp]) -> tuple[np.ndarray, float]:
     return np.array(ok), (time.process_time() - t) / len(grasps)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--grasps", type=int, default=40)
-    ap.add_argument("--rates", type=float, nargs="+", default=[240.0, 480.0, 960.0])
-    ap.add_argument("--out", type=Path, default=Path("bench/results/mujoco_agreement.json"))
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--grasps", type=int_at_least(1), default=40, help="perturbed grasps per hand")
+    ap.add_argument("--rates", type=positive_float, nargs="+", default=[240.0, 480.0, 960.0],
+                    help="MuJoCo sim_hz values")
+    ap.add_argument("--out", type=Path, default=Path("bench/results/mujoco_agreement.json"), help="figures file (JSON)")
     ap.add_argument("--mujoco", type=json.loads, default={}, help='MujocoConfig overrides, JSON: \'{"cone": "pyramidal"}\'')
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     results = {"physics": PhysicsConfig().to_dict(), "mujoco": MujocoConfig.make(args.mujoco).to_dict(), "hands": {}}
     for hand, (obj, g) in good_grasps().items():
@@ -79,7 +80,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

@@ -11,11 +11,11 @@ an older commit) to compare.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
+from mg_env.cli import Parser, run
 from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.protocols import PROTOCOLS
 from mg_env.reference_grasps import carry_grasps
@@ -54,10 +54,10 @@ def run_old(checkout: str, grasps: dict) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
     ap.add_argument("--old", default=None, help="another checkout whose legacy 'lift' env judges the same carries")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     out, vectors = {}, {}
     for hand in ("allegro", "shadow", "panda"):
         for obj in OBJECTS:
@@ -92,4 +92,4 @@ def subprocess_describe(checkout: str) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run(main))

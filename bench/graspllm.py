@@ -10,7 +10,6 @@ bench/results/graspllm.json.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys
@@ -29,6 +28,7 @@ from agents.graspllm.model import GraspLLM
 from agents.graspllm.pretrain import load_encoder
 from mg_env.datasets import load_dataset
 from mg_env.cache import atomic_write_json
+from mg_env.cli import Parser, int_at_least, run
 from mg_env.objects import load_asset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,13 +78,14 @@ def time_training(model: GraspLLM, steps: int = 4) -> dict:
             "mean_tokens_per_conversation": tok / (8 * steps)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", default=str(ROOT / "agents/checkpoints/graspllm_cpu_mix_v1"))
-    ap.add_argument("--n", type=int, default=5, help="objects (x 3 hands) per decoder")
-    ap.add_argument("--threads", type=int, default=1)
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--checkpoint", default=str(ROOT / "agents/checkpoints/graspllm_cpu_mix_v1"),
+                    help="the model timed (without one: the untrained cpu recipe)")
+    ap.add_argument("--n", type=int_at_least(1), default=5, help="objects (x 3 hands) per decoder")
+    ap.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads")
     ap.add_argument("--out", default=str(ROOT / "bench/results/graspllm.json"), help="figures file (JSON)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     c0 = time.process_time()
     if (Path(args.checkpoint) / "config.json").exists():
@@ -103,7 +104,8 @@ def main() -> None:
     out = Path(args.out)
     atomic_write_json(out, res)
     print(json.dumps(res["decoders"], indent=1), json.dumps(res["training"], indent=1), f"-> {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

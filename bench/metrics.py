@@ -7,7 +7,6 @@ and the object point cloud are built once before timing (as in an env, where the
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import time
@@ -17,6 +16,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from mg_env.cli import Parser, int_at_least, run
 from mg_env.hands import get_hand
 from mg_env.hands.fk import TorchHand
 from mg_env.metrics import (annotate_contacts, chamfer_cm, contact_text_detailed, contact_text_general,
@@ -49,12 +49,13 @@ def timed(fn, items):
     return float(np.median(ts) * 1e3), outs
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--object", default="mug_000")
-    ap.add_argument("--n", type=int, default=20)
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "metrics.json"))
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--object", default="mug_000", help="the object the metrics are timed on")
+    ap.add_argument("--n", type=int_at_least(1), default=20, help="grasps per hand")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "metrics.json"),
+                    help="figures file (JSON)")
+    args = ap.parse_args(argv)
     asset = load_asset(args.object)
     object_query(asset)  # build the cached scene and point cloud outside the timing
     results = {"object": args.object, "n_faces": int(len(asset.mesh.faces)), "n_grasps": args.n,
@@ -93,7 +94,8 @@ def main() -> None:
         print(f"{c:34s}" + "".join(f"{results['hands'][h][c]:10.2f}" for h in results["hands"]))
     for h, row in results["hands"].items():
         print(h, row["_sample"])
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

@@ -9,7 +9,6 @@ Writes bench/results/objects.json and prints a table with the medians.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -20,12 +19,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mg_env.cli import Parser, int_at_least, run  # noqa: E402 - after the checkout is on the path (reads no cache)
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--n", type=int, default=6)
+
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--n", type=int_at_least(1), default=6, help="objects, one per category")
     ap.add_argument("--cache", default=None, help="cache dir (default: a fresh temp dir)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     os.environ["MG_ENV_CACHE"] = args.cache or tempfile.mkdtemp(prefix="mg_bench_")
     import mg_env.objects as O
     from mg_env.objects.procedural import cached_generate
@@ -57,7 +58,8 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"objects": rows, "median": med, "cpu_count": os.cpu_count()}, indent=2))
     print("wrote", out)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

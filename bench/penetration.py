@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # dataset_tools, from a checkout (as bench/synth.py)
+from mg_env.cli import Parser, about, run  # noqa: E402
 from mg_env.datasets import load_dataset  # noqa: E402
 from mg_env.engines.mujoco import MujocoScene  # noqa: E402
 from mg_env.hands import HANDS  # noqa: E402
@@ -65,13 +65,15 @@ def mujoco_probe(scene: MujocoScene, grasp) -> float:
     return max([0.0] + [-sep for _, sep, _ in scene.probe_contacts()])
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("dataset")
-    ap.add_argument("--out", default="bench/results/mujoco_penetration_check.json")
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("dataset", help="a finished dataset folder")
+    ap.add_argument("--out", default="bench/results/mujoco_penetration_check.json", help="figures file (JSON)")
+    args = ap.parse_args(argv)
+    with about("dataset"):
+        ds = load_dataset(args.dataset)
     planes, scenes, rows = {}, {}, []
-    for g in load_dataset(args.dataset).grasps:
+    for g in ds.grasps:
         spec = HANDS[g.hand]
         if g.object_id not in planes:
             planes[g.object_id] = [ConvexHull(h).equations for h in load_asset(g.object_id).collision_hulls]
@@ -94,7 +96,8 @@ def main() -> None:
         json.dump({"dataset": args.dataset, "summary": summary,
                    "columns": ["grasp_id", "hand", "physx_mm", "mujoco_mm", "lower_bound_mm"], "rows": rows}, f, indent=1)
     print(json.dumps(summary, indent=1))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

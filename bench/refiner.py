@@ -20,7 +20,6 @@ disk, and the base's proposal, ~0.1-0.2 s for retrieval with an instruction; rep
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -32,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mg_env.cli import Parser, int_at_least, run  # noqa: E402 - after the checkout is on the path
 
 
 def step_times(hand: str, objects: list[str], args) -> np.ndarray:
@@ -96,19 +97,20 @@ def loop_rate(hand: str, objects: list[str], args, updates: int, rollout: str) -
     return rate, warm, np.asarray(steps)
 
 
-def main(argv=None) -> int:
-    from agents.refiner.train import Args, train_objects
+def main(argv: list[str] | None = None) -> int:
+    from agents.refiner.train import ROLLOUTS, Args, train_objects
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--hands", nargs="+", default=["panda", "allegro"])
-    ap.add_argument("--objects", type=int, default=8)
-    ap.add_argument("--updates", type=int, default=6, help="timed updates of 2 x 32 grasps each")
-    ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=["workers", "lockstep", "overlap"])
+    ap = Parser(description=__doc__)
+    ap.add_argument("--hands", nargs="+", default=["panda", "allegro"], help="hands timed")
+    ap.add_argument("--objects", type=int_at_least(1), default=8, help="train objects (train.py --n-objects)")
+    ap.add_argument("--updates", type=int_at_least(1), default=6, help="timed updates of 2 x 32 grasps each")
+    ap.add_argument("--rollouts", nargs="+", default=["workers", "lockstep"], choices=ROLLOUTS, help="modes timed")
     ap.add_argument("--dataset", default=Args.dataset, help="the base's data (train.py --dataset)")
     ap.add_argument("--base", default="retrieval", help="the base agent (a train.py --bases entry)")
     ap.add_argument("--leave-one-out", action="store_true", help="train.py --leave-one-out")
-    ap.add_argument("--instructions-per-object", type=int, default=Args.instructions_per_object)
-    ap.add_argument("--out", default="bench/results/refiner.json")
+    ap.add_argument("--instructions-per-object", type=int_at_least(0), default=Args.instructions_per_object,
+                    help="train.py --instructions-per-object")
+    ap.add_argument("--out", default="bench/results/refiner.json", help="figures file (JSON)")
     a = ap.parse_args(argv)
     args = Args(n_objects=a.objects, dataset=a.dataset, bases=[a.base], leave_one_out=a.leave_one_out,
                 instructions_per_object=a.instructions_per_object)
@@ -149,4 +151,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))

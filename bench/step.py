@@ -14,7 +14,6 @@ busy machine do not inflate.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import time
@@ -24,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 import mg_env
+from mg_env.cli import Parser, int_at_least, run
 from mg_env.protocols import failure_kind
 from mg_env.reference_grasps import SPOILERS, good_grasps
 
@@ -42,11 +42,11 @@ def timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--trials", type=int, default=30)
-    ap.add_argument("--out", type=Path, default=Path("bench/results/step.json"))
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--trials", type=int_at_least(1), default=30, help="timed trials per hand")
+    ap.add_argument("--out", type=Path, default=Path("bench/results/step.json"), help="figures file (JSON)")
+    args = ap.parse_args(argv)
     results = {"machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cpus",
                "physics": mg_env.PhysicsConfig().to_dict(), "hands": {}}
     rng = np.random.default_rng(0)
@@ -103,7 +103,8 @@ def main() -> None:
         print(f"{hand:8s} failing: " + "; ".join(f"{k}: {v['median_ms']:.1f} / {v['cpu_median_ms']:.1f}ms, "
                                                   f"{v['sim_steps']} sim steps ({v['failure']})" for k, v in r["failing"].items()))
     print(f"wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

@@ -17,7 +17,6 @@ torch single-threaded: one process = one core.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import subprocess
@@ -30,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mg_env.cli import Parser, UsageError, int_at_least, run  # noqa: E402 - after the checkout is on the path
 
 # 8 library objects of different categories (5-30 cm) and the 4 primitives
 OBJECTS = ["mug_000", "hammer_000", "bottle_000", "bowl_000", "kettle_000", "screwdriver_000", "spray_bottle_000",
@@ -93,14 +94,16 @@ def run_hand(preset: str, hand: str, objects: list[str], k: int) -> dict:
             "per_object": per_object}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--presets", nargs="+", default=["legacy", "fast"], choices=["legacy", "fast"])
-    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"])
-    ap.add_argument("--objects", nargs="+", default=OBJECTS)
-    ap.add_argument("--k", type=int, default=4, help="grasps requested per (object, hand)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "synth.json"))
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--presets", nargs="+", default=["legacy", "fast"], choices=["legacy", "fast"],
+                    help="presets timed")
+    ap.add_argument("--hands", nargs="+", default=["allegro", "shadow", "panda"], help="hands timed")
+    ap.add_argument("--objects", nargs="+", default=OBJECTS, help="objects synthesised on")
+    ap.add_argument("--k", type=int_at_least(1), default=4, help="grasps requested per (object, hand)")
+    ap.add_argument("--workers", type=int_at_least(1), default=2, help="processes (one core each)")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "synth.json"),
+                    help="figures file (JSON)")
     ap.add_argument("--merge-from", nargs="+", default=[], help="merge the runs of these result files into --out (no runs)")
     a = ap.parse_args(argv)
     import torch
@@ -116,7 +119,7 @@ def main(argv=None) -> int:
         for f in a.merge_from:
             new = json.loads(Path(f).read_text())
             if new["params"] != res["params"]:
-                raise SystemExit(f"--merge-from: {f} was run with other parameters {new['params']}")
+                raise UsageError(f"--merge-from: {f} was run with other parameters {new['params']}")
             res["runs"].update(new["runs"])
             res.setdefault("merged", []).append({"command": new["command"], "runs": sorted(new["runs"])})
         _finish(res, a.out)
@@ -148,4 +151,4 @@ def _finish(res: dict, out: str) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(run(main))

@@ -9,12 +9,12 @@ pose with the hand open, where the load pulls the object away.
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import gymnasium as gym
 
 import mg_env
+from mg_env.cli import Parser, make_folder, run
 from mg_env.reference_grasps import SPOILERS, good_grasps, open_hand, panda_top_down
 from mg_env.vis.animation import save_trial_gif
 from mg_env.vis.plots import save_grasp_png
@@ -30,10 +30,11 @@ def trials():
         yield "panda", obj, "top-down", panda_top_down(width)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path("outputs/demo"), help="folder of the PNGs and GIFs")
+    args = ap.parse_args(argv)
+    make_folder(args.out)
 
     envs, rows = {}, []
     for hand, obj, label, grasp in trials():
@@ -67,7 +68,8 @@ def main() -> None:
         path = save_trial_gif(u.spec_hand, u.asset, u.last_trajectory, args.out / f"allegro_trial_{label}.gif",
                               result="success" if reward else f"failed: {info['failure']}")
         print(f"saved {path} ({len(u.last_trajectory)} recorded frames)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run(main))

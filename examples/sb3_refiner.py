@@ -12,7 +12,6 @@ Prints the deterministic policy's success before and after training (about 2 min
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import mg_env  # noqa: E402
+from mg_env.cli import Parser, int_at_least, positive_float, run  # noqa: E402
 from agents.base import make_agent  # noqa: E402
 from agents.refiner.env import RefineEnv  # noqa: E402
 
@@ -41,15 +41,15 @@ def success(model, env, n: int = 4) -> float:
     return float(np.mean(wins))
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
+    ap = Parser(description=__doc__)
+    ap.add_argument("--steps", type=int_at_least(1), default=3000, help="env steps (grasps) of PPO training")
+    ap.add_argument("--shift", type=positive_float, default=0.02, help="how far the base grasp is spoiled (m)")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="PPO's seed")
+    a = ap.parse_args(argv)
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_checker import check_env
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--steps", type=int, default=3000, help="env steps (grasps) of PPO training")
-    ap.add_argument("--shift", type=float, default=0.02, help="how far the base grasp is spoiled (m)")
-    ap.add_argument("--seed", type=int, default=0)
-    a = ap.parse_args(argv)
     env = make_env(a.shift)
     check_env(env, warn=True)
     # one-step episodes: gamma is irrelevant; small rollouts so that the policy updates every 64 grasps
@@ -65,4 +65,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run(main))
