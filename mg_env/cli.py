@@ -9,7 +9,8 @@ keeps its `Args` dataclass as the one declaration (`arg` fields, `parser_from_da
 A user's mistake is one line on stderr naming the flag or field and what is allowed, with exit code
 2 (argparse's own convention): a usage error of the parser, a UsageError, an OSError (a missing
 file, a folder we may not write), or a ValueError raised by the project's own checks (mg_env, agents,
-dataset_tools name the field and the allowed values). `about(flag)` puts the flag's name in front of such an error.
+dataset_tools name the field and the allowed values). `about(flag)` puts the flag's name in front of
+such an error.
 A bug still shows its traceback: any other exception, and a ValueError raised inside a library we
 call (numpy, torch, json ...). `MG_ENV_DEBUG=1` shows the traceback of a user error too.
 """
@@ -53,7 +54,8 @@ def int_at_least(lo: int) -> Callable[[str], int]:
     return parse
 
 
-def float_in(lo: float, hi: float = math.inf, *, open_lo: bool = False, open_hi: bool = False) -> Callable[[str], float]:
+def float_in(lo: float, hi: float = math.inf, *, open_lo: bool = False,
+             open_hi: bool = False) -> Callable[[str], float]:
     """argparse type: a finite number in [lo, hi] (open_lo / open_hi leave that end out)."""
     def parse(s: str) -> float:
         try:
