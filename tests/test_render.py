@@ -192,3 +192,24 @@ def test_animation_of_a_recorded_trial(tmp_path):
                        result=f"failed: {info['failure']}", max_frames=20)
     with Image.open(p) as im:
         assert im.n_frames == min(20, len(frames))
+
+
+def test_pictures_take_what_env_step_returns(tmp_path):
+    """info["closed_grasp"] is a plain list: the picture functions take it (and vectors) as they take a Grasp."""
+    from mg_env.envs.grasp_env import MultiGraspEnv
+
+    obj, g = good_grasps()["panda"]
+    env = MultiGraspEnv(hand="panda", objects=[obj], metrics=None)
+    env.reset(seed=0, options={"object": obj})
+    info = env.step(g)[4]
+    closed = info["closed_grasp"]
+    assert isinstance(closed, list)
+    spec, asset = env.spec_hand, env.asset
+    assert plots.save_grasp_png(spec, closed, None, tmp_path / "closed.png", asset=asset).exists()
+    img = plots.render_grasp_rgb(spec, np.asarray(closed), asset.point_cloud(512).points, asset=asset, size=(96, 96))
+    assert img.ndim == 3 and img.shape[2] == 3
+    assert plots.to_grasp(spec, closed) == plots.to_grasp(spec, np.asarray(closed, dtype=np.float64))
+    with pytest.raises(ValueError, match="must have length 7"):
+        plots.save_grasp_png(spec, closed[:-1], None, tmp_path / "short.png", asset=asset)
+    with pytest.raises(ValueError, match="this env's hand is 'panda'"):
+        R.grasp_scene(spec, good_grasps()["allegro"][1], asset)

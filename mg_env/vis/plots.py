@@ -6,6 +6,9 @@ with a one-line warning, to the matplotlib picture below: hand surface points co
 over the object cloud, in the renders' colours. Figures are drawn on matplotlib's Agg canvas
 directly (no pyplot, no global backend change), so they need no display and leave notebooks'
 inline backend alone.
+
+A grasp may be given as a `Grasp`, a grasp vector or a plain list (e.g. `info["closed_grasp"]`,
+the hand as the simulation closed it), so what `env.step` returns can be drawn as it is.
 """
 from __future__ import annotations
 
@@ -16,9 +19,18 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ..grasp import Grasp
+from ..grasp import Grasp, as_grasp
 from ..hands import HandSpec
 from . import render as R
+
+
+GraspLike = Grasp | np.ndarray | list | tuple | None
+
+
+def to_grasp(spec: HandSpec, grasp: GraspLike) -> Grasp | None:
+    """`grasp` as a `Grasp` of `spec`'s hand (None stays None): vectors and lists, such as
+    info["closed_grasp"], are converted; a wrong length or another hand's grasp is a ValueError."""
+    return None if grasp is None else as_grasp(grasp, spec)
 
 
 def new_figure(figsize=(5, 5), dpi=100) -> Figure:
@@ -36,9 +48,10 @@ def set_cube_limits(ax, lo: np.ndarray, hi: np.ndarray) -> None:
     ax.set_zlim(c[2] - r, c[2] + r)
 
 
-def plot_grasp(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, title: str = "",
+def plot_grasp(spec: HandSpec, grasp: GraspLike, points: np.ndarray | None, title: str = "",
                ax=None, max_object_points: int = 3000):
     """Draw one grasp into a 3D matplotlib axis (made if `ax` is None); returns the figure."""
+    grasp = to_grasp(spec, grasp)
     fig = None
     if ax is None:
         fig = new_figure()
@@ -86,10 +99,11 @@ def _shaded() -> bool:
         return False
 
 
-def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, path: str | Path,
+def save_grasp_png(spec: HandSpec, grasp: GraspLike, points: np.ndarray | None, path: str | Path,
                    title: str = "", asset=None) -> Path:
     """Three shaded views of the grasp side by side (object mesh when `asset` is given, else the
     points), as a PNG; two matplotlib views when no renderer is available."""
+    grasp = to_grasp(spec, grasp)
     path = Path(path)
     if _shaded():
         scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
@@ -99,9 +113,10 @@ def save_grasp_png(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | Non
     return save_grasp_png_matplotlib(spec, grasp, points, path, title)
 
 
-def save_grasp_png_matplotlib(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None,
+def save_grasp_png_matplotlib(spec: HandSpec, grasp: GraspLike, points: np.ndarray | None,
                               path: str | Path, title: str = "") -> Path:
     """Two views of the grasp side by side, as a PNG (points, matplotlib)."""
+    grasp = to_grasp(spec, grasp)
     fig = new_figure(figsize=(10, 5))
     for k, (_, elev, azim) in enumerate(VIEWS):
         ax = fig.add_subplot(1, len(VIEWS), k + 1, projection="3d")
@@ -113,11 +128,12 @@ def save_grasp_png_matplotlib(spec: HandSpec, grasp: Grasp | None, points: np.nd
     return path
 
 
-def render_grasp_rgb(spec: HandSpec, grasp: Grasp | None, points: np.ndarray | None, asset=None,
+def render_grasp_rgb(spec: HandSpec, grasp: GraspLike, points: np.ndarray | None, asset=None,
                      size: tuple[int, int] = (480, 480), labels: bool = True) -> np.ndarray:
     """The grasp picture as an (H, W, 3) uint8 array (what `env.render()` returns): one shaded
     front view (with title and legend unless `labels=False`), or the matplotlib picture when no
     renderer is available."""
+    grasp = to_grasp(spec, grasp)
     if _shaded():
         scene = R.grasp_scene(spec, grasp, asset=asset, points=points)
         _, elev, azim = R.views_for(spec, grasp.to_matrix() if grasp is not None else None)[0]

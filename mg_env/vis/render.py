@@ -27,6 +27,7 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
+from ..grasp import as_grasp
 from ..hands import HandSpec
 from ..hands.kinematics import Geom
 from ..hands.surface import geom_mesh, hand_points
@@ -223,7 +224,9 @@ def add_contacts(scene: Scene, points: np.ndarray, fingers: list[str]) -> None:
 def grasp_scene(spec: HandSpec, grasp=None, asset=None, points: np.ndarray | None = None,
                 link_poses: dict[str, np.ndarray] | None = None, object_pose: np.ndarray | None = None,
                 contacts: bool = True) -> Scene:
-    """Hand (at `grasp`, or at explicit `link_poses`) + object mesh (or `points`) + contacts."""
+    """Hand (at `grasp`: a `Grasp`, a grasp vector or a list; or at explicit `link_poses`) + object
+    mesh (or `points`) + contacts."""
+    grasp = None if grasp is None else as_grasp(grasp, spec)
     scene = Scene()
     if asset is not None:
         add_object(scene, asset, object_pose)

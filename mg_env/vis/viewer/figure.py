@@ -13,6 +13,7 @@ import numpy as np
 import trimesh
 
 from .. import render as R
+from ...grasp import as_grasp
 from ...hands import HandSpec
 
 DECIMALS = 4  # 0.1 mm: below what the eye sees at hand scale, keeps pages small
@@ -69,7 +70,9 @@ def contact_traces(spec: HandSpec, link_poses: dict[str, np.ndarray], asset) -> 
 
 
 def grasp_traces(spec: HandSpec, grasp, asset) -> list[dict]:
-    """Hand and contact traces of `grasp` (object frame); the object's traces are shared per object."""
+    """Hand and contact traces of `grasp` (a `Grasp`, a vector or a list; object frame); the object's
+    traces are shared per object."""
+    grasp = as_grasp(grasp, spec)
     poses = spec.link_poses(grasp.to_matrix(), grasp.joints)
     return hand_traces(spec, poses) + contact_traces(spec, poses, asset)
 
