@@ -1,10 +1,9 @@
 """python -m mg_env.vis.viewer DATASET_OR_RESULTS [MORE ...] --out site/ [--per-group 4] [--limit 200] [--animate N]"""
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-from mg_env.cli import UsageError, int_at_least, run
+from mg_env.cli import Parser, UsageError, int_at_least, run
 
 from . import build_site
 
@@ -12,8 +11,7 @@ PROG = "python -m mg_env.vis.viewer"
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog=PROG,
-                                description="Write a static, offline HTML grasp viewer (open OUT/index.html).")
+    p = Parser(prog=PROG, description="Write a static, offline HTML grasp viewer (open OUT/index.html).")
     p.add_argument("sources", nargs="+", type=Path,
                    help="dataset folders, results folders (records.jsonl) or .jsonl files")
     p.add_argument("--out", required=True, type=Path, help="output folder (created; files in it are overwritten)")
@@ -29,6 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     index = build_site(a.sources, a.out, a.per_group, a.limit, a.seed, progress=not a.no_progress, animate=a.animate)
     print(f"wrote {index}")
     return 0
+
+
+def cli() -> None:
+    """The `mg-view` console script."""
+    raise SystemExit(run(main, prog="mg-view"))
 
 
 if __name__ == "__main__":
