@@ -213,3 +213,17 @@ def test_pictures_take_what_env_step_returns(tmp_path):
         plots.save_grasp_png(spec, closed[:-1], None, tmp_path / "short.png", asset=asset)
     with pytest.raises(ValueError, match="this env's hand is 'panda'"):
         R.grasp_scene(spec, good_grasps()["allegro"][1], asset)
+
+
+def test_view_labels_stay_on_one_line():
+    """A title too long for the picture is cut short; the view's name stays on the title's line."""
+    from PIL import ImageDraw
+
+    blank = np.full((480, 480, 3), 255, np.uint8)
+    title = "Shadow Hand on a very long object name " * 4
+    img = R.annotate(blank, title=title, caption="front")
+    f = R.font(max(10, 480 // 36))
+    bottom = ImageDraw.Draw(Image.fromarray(blank)).textbbox((8, 6), title + "front", font=f)[3]
+    ink = (img < 250).any(axis=2)
+    assert ink[:bottom + 1].any() and ink[:bottom + 1, -60:].any()  # title and caption on the first line
+    assert not ink[bottom + 1:].any()  # nothing on a second line

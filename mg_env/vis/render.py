@@ -426,24 +426,31 @@ def font(size: int = 14) -> ImageFont.ImageFont:
         return ImageFont.load_default(size=size)
 
 
+def fit_text(draw: ImageDraw.ImageDraw, text: str, f, width: float) -> str:
+    """`text`, cut with an ellipsis where it would be wider than `width` pixels."""
+    if draw.textlength(text, font=f) <= width:
+        return text
+    while text and draw.textlength(text + "...", font=f) > width:
+        text = text[:-1]
+    return text.rstrip() + "..."
+
+
 def annotate(img: np.ndarray, title: str = "", legend: dict[str, str] | None = None,
              caption: str = "", note: str = "", note_colour: tuple = (170, 30, 30)) -> np.ndarray:
-    """Title (top left), caption (top right, or below the title when both do not fit), a note
-    on the lines below (wrapped; e.g. the outcome of a trial) and a colour legend (bottom left)."""
+    """Title (top left) and caption (top right, e.g. the view's name) on one line, the title cut
+    short rather than the caption pushed onto a second line; a note on the lines below (wrapped;
+    e.g. the outcome of a trial) and a colour legend (bottom left)."""
     im = Image.fromarray(img)
     d = ImageDraw.Draw(im)
     fs = max(10, im.height // 36)
     f = font(fs)
     y = 6
+    caption = fit_text(d, caption, f, im.width - 16)
+    w = d.textlength(caption, font=f) if caption else 0.0
     if title:
-        d.text((8, y), title, fill=(30, 30, 30), font=f)
+        d.text((8, y), fit_text(d, title, f, im.width - 16 - (w + 16 if caption else 0)), fill=(30, 30, 30), font=f)
     if caption:
-        w = d.textlength(caption, font=f)
-        if title and d.textlength(title, font=f) + w + 24 > im.width:
-            y += fs + 4
-            d.text((8, y), caption, fill=(30, 30, 30), font=f)
-        else:
-            d.text((im.width - w - 8, y), caption, fill=(30, 30, 30), font=f)
+        d.text((im.width - w - 8, y), caption, fill=(30, 30, 30), font=f)
     if note:
         per_line = max(10, int((im.width - 16) / (0.55 * fs)))
         for line in textwrap.wrap(note, per_line):
