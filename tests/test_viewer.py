@@ -12,7 +12,8 @@ import pytest
 from PIL import Image
 
 from mg_env.reference_grasps import far_away, good_grasps
-from mg_env.vis.viewer import build_site, load_entries
+from mg_env.vis.viewer import Entry, build_site, load_entries
+from mg_env.vis.viewer.entries import pick
 from mg_env.vis.viewer.__main__ import main as viewer_main
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
@@ -74,7 +75,13 @@ def test_dataset_site_has_gallery_pages_pictures_and_offline_plotly(dataset_site
         for kind in ("thumb", "views"):
             assert (dataset_site / "img" / f"{p.stem}_{kind}.png").exists()
     page = pages[0].read_text()
-    assert "Instruction" in page and "Contacts" in page and "touch" in page
+    assert "Instruction" in page and "Contacts" in page
+    assert any("touch" in p.read_text() for p in pages)  # a dexterous hand's contact text
+    for text in [index] + [p.read_text() for p in pages]:  # the legacy lift protocol's field is not shown
+        assert "lift_height" not in text
+    # the badge is the stored verdict, labelled as such; each card names its dataset
+    assert "stored verdict (judged on an unrecorded machine)" in page
+    assert index.count("dataset: synth_dataset") == 4
     obj_js = list((dataset_site / "objects").glob("*.js"))
     assert obj_js and all("MG_OBJECTS" in f.read_text() for f in obj_js)
 
@@ -102,6 +109,58 @@ def test_records_open_in_the_viewer_with_filters_and_an_animated_failure(records
     assert len(gifs) == 1 and "-2_trial" in gifs[0].name  # the failure (record 2) is the one animated
     page = (tmp_path / "grasps" / gifs[0].name.replace("_trial.gif", ".html")).read_text()
     assert "re-simulated with the default protocol: failed" in page
+
+
+def test_limit_spreads_over_objects_and_hands():
+    """--limit 6 of five bottles x three hands: six objects, two per hand (not the first bottles')."""
+    entries = [Entry(id=f"{o}-{h}-{k}", source="ds", hand=h, object_id=o, grasp=[], success=True)
+               for o in ("bottle_000", "bottle_001", "bottle_002", "bottle_003", "bottle_004", "bottle_005")
+               for h in ("allegro", "panda", "shadow") for k in range(4)]
+    six = pick(entries, per_group=4, limit=6)
+    assert len({e.object_id for e in six}) == 6
+    assert sorted(e.hand for e in six) == ["allegro"] * 2 + ["panda"] * 2 + ["shadow"] * 2
+    assert [e.id for e in six] == [e.id for e in pick(entries, per_group=4, limit=6)]  # seeded
+    every = pick(entries, per_group=2, limit=1000)
+    assert len(every) == 6 * 3 * 2 and len({e.id for e in every}) == len(every)
+
+
+def test_badge_is_the_verdict_the_page_shows(tmp_path):
+    """A record stored as a success whose re-simulation fails: badge, card and filter say failed
+    (re-simulated here), and the stored verdict is shown too, labelled with its machine; without
+    --animate the badge is the stored verdict, so labelled. Cards name the agent of run.json."""
+    obj, g = good_grasps()["panda"]
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"agent": "my_agent", "machine": "Test CPU, 2 cores"}))
+    record = {"hand": "panda", "object": obj, "grasp": far_away(g).to_vector().tolist(), "success": True}
+    (run / "records.jsonl").write_text(json.dumps(record) + "\n")
+
+    def built(animate: int) -> tuple[str, str]:
+        site = tmp_path / f"site{animate}"
+        assert viewer_main([str(run), "--out", str(site), "--no-progress", "--animate", str(animate)]) == 0
+        (page,) = (site / "grasps").glob("*.html")
+        return page.read_text(), (site / "index.html").read_text()
+
+    page, index = built(animate=1)
+    h1 = re.search(r"<h1.*?</h1>", page).group(0)
+    assert "failed" in h1 and "re-simulated here" in h1 and "success" not in h1
+    assert "Stored verdict (judged on Test CPU, 2 cores)</b>: success" in page and "verdicts differ" in page
+    assert 'data-success="false"' in index and "0 of 1" in index  # re-simulated once, it did not hold here
+    assert "agent: my_agent" in index and 'data-source="my_agent"' in index
+
+    page, index = built(animate=0)
+    h1 = re.search(r"<h1.*?</h1>", page).group(0)
+    assert "success" in h1 and "stored verdict (judged on Test CPU, 2 cores)" in h1
+    assert 'data-success="true"' in index and "re-simulated" not in index
+
+
+def test_labels_stay_on_one_line(dataset_site):
+    """Card labels (verdict, agent) and filter labels do not wrap: nowrap in the CSS, one .line each."""
+    css = (dataset_site / "assets" / "style.css").read_text()
+    assert re.search(r"\.card \.line \{[^}]*white-space: nowrap", css)
+    assert re.search(r"\.filters label \{[^}]*white-space: nowrap", css)
+    cards = re.findall(r'<div class="meta">(.*?)</a>', (dataset_site / "index.html").read_text())
+    assert len(cards) == 4 and all(c.startswith('<div class="line"') for c in cards)
 
 
 def test_bad_records_name_the_missing_field(tmp_path):

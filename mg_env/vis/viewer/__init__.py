@@ -6,7 +6,8 @@ Opens from disk with no network (plotly.js ships in the folder). A gallery per o
 (shaded thumbnails) with filters (source, hand, category, success, instruction level); each grasp
 has its own page: an interactive 3D view (plotly mesh3d: rotate, zoom) of the hand's collision
 geometry and the object's parts with the contacts, three shaded views, the instruction or
-conversation, the contact text, metrics, success and the reason of a failure.
+conversation, the contact text, metrics and the verdict: the stored one, labelled with the machine
+that judged it, and with --animate the viewer's own re-simulation (then the page's badge).
 Sources and the minimal record format: mg_env/vis/viewer/entries.py.
 """
 from __future__ import annotations
@@ -20,8 +21,9 @@ from .site import write_site
 def build_site(sources: list[str | Path], out: str | Path, per_group: int = 4, limit: int = 200,
                seed: int = 0, progress: bool = True, animate: int = 0) -> Path:
     """Read every source, pick at most `per_group` grasps per (source, object, hand) and `limit` in
-    all, and write the site into `out`; returns the path of index.html. `animate`: that many
-    grasps (failures first) are re-simulated and their trial shown as an animation."""
+    all (round robin over sources, hands and objects), and write the site into `out`; returns the
+    path of index.html. `animate`: that many grasps (failures first) are re-simulated and their
+    trial shown as an animation."""
     entries: list[Entry] = []
     for s in sources:
         entries += load_entries(s)

@@ -6,8 +6,13 @@ Sources
 - evaluation records (`agents.evaluate` writes `<out>/records.jsonl`): a results folder or the
   .jsonl file itself. Each line is one judged grasp. Required keys: "hand", "object" (or
   "object_id"), "grasp" (the grasp vector), "success". Optional: "id", "category", "instruction",
-  "level", "failure", "conversation" (a list of {"from", "value"} turns), and any numbers
-  (e.g. "cd_cm", "pen_cm", "q1"), shown as metrics.
+  "level", "failure", "agent", "machine", "conversation" (a list of {"from", "value"} turns), and
+  any numbers (e.g. "cd_cm", "pen_cm", "q1"), shown as metrics. The agent is named by the record,
+  else by run.json or summary.json beside it; only without any of them by the folder's name.
+
+`success` is the STORED verdict: judged where the dataset was built or the records were written
+(`judged_on`: the "machine" the files name, when they name one). A grasp re-simulated by the viewer
+(--animate) carries that verdict too (`resim_success`, `resim_outcome`); pages show that one first.
 """
 from __future__ import annotations
 
@@ -19,15 +24,17 @@ import numpy as np
 
 from ...hands import get_hand
 
-# Numbers of a record shown in the metrics table, in this order, when present.
-METRIC_KEYS = ("cd_cm", "pen_cm", "penetration_cm", "q1", "lift_height", "drift", "max_penetration", "energy",
+# Numbers of a record shown in the metrics table, in this order, when present (not "lift_height":
+# the legacy lift protocol's, 0 under the current one).
+METRIC_KEYS = ("cd_cm", "pen_cm", "penetration_cm", "q1", "drift", "max_penetration", "energy",
                "on_part", "finger_jaccard", "time_s")
+DATASET_METRICS = ("q1", "penetration_cm", "drift", "max_penetration", "energy")
 
 
 @dataclass
 class Entry:
     id: str
-    source: str  # dataset folder name or agent / run name
+    source: str  # dataset folder name or agent name
     hand: str
     object_id: str
     grasp: list[float]
@@ -39,6 +46,10 @@ class Entry:
     contact_text: str = ""
     conversations: list[list[dict]] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
+    agent: str = ""  # the agent that proposed the grasp (records); "" for dataset grasps
+    judged_on: str = ""  # the machine of the stored verdict, when the files name it
+    resim_success: bool | None = None  # the viewer's own re-simulation (--animate), when there is one
+    resim_outcome: str = ""  # its verdict in words: "success" or "failed: <why>"
 
 
 def _strip_point(text: str) -> str:
@@ -58,6 +69,7 @@ def from_dataset(root: Path) -> list[Entry]:
     from mg_env.datasets import load_dataset
 
     ds = load_dataset(root)
+    machine = _machine(ds.manifest, _json(Path(ds.root) / "build.json"), ds.stats)
     convs: dict[str, list] = {}
     for c in ds.conversations:
         for gid in c.grasp_ids:
@@ -67,15 +79,31 @@ def from_dataset(root: Path) -> list[Entry]:
         cs = sorted(convs.get(g.grasp_id, []), key=lambda c: c.type != "single")  # single-hand ones first
         asked = [(c, _request_for(c.conversations, g.hand)) for c in cs]
         first, request = next(((c, r) for c, r in asked if r), (cs[0], "") if cs else (None, ""))
-        metrics = {k: getattr(g, k) for k in ("q1", "penetration_cm", "lift_height", "drift", "max_penetration",
-                                               "energy")}
+        metrics = {k: getattr(g, k) for k in DATASET_METRICS}
         out.append(Entry(
             id=g.grasp_id, source=Path(root).name, hand=g.hand, object_id=g.object_id,
             grasp=[float(x) for x in g.vector], success=True, category=g.category,
             instruction=request, level=first.level if first else "",
             contact_text=g.contact_text_detailed, conversations=[c.conversations for c in cs[:4]],
-            metrics={"split": g.split, "generator": g.source, **metrics}))
+            metrics={"split": g.split, "generator": g.source, **metrics}, judged_on=machine))
     return out
+
+
+def _machine(*docs: dict) -> str:
+    """The first "machine" named by these JSON documents (top level or under "meta"), else ""."""
+    for d in docs:
+        m = d.get("machine") or (d.get("meta") or {}).get("machine")
+        if m:
+            return str(m)
+    return ""
+
+
+def _json(path: Path) -> dict:
+    try:
+        doc = json.loads(path.read_text()) if path.exists() else {}
+    except json.JSONDecodeError:
+        return {}
+    return doc if isinstance(doc, dict) else {}
 
 
 def _records_path(path: Path) -> Path:
@@ -90,10 +118,9 @@ def _records_path(path: Path) -> Path:
 def from_records(path: Path) -> list[Entry]:
     """Entries of evaluation records (records.jsonl, or a folder holding it and run.json)."""
     p = _records_path(Path(path))
-    name = p.parent.name
-    run = p.parent / "run.json"
-    if run.exists():
-        name = json.loads(run.read_text()).get("agent", name)
+    run, summary = _json(p.parent / "run.json"), _json(p.parent / "summary.json")
+    run_agent = str(run.get("agent") or summary.get("agent") or "")
+    run_machine = _machine(run, summary)
     out = []
     for n, line in enumerate(p.read_text().splitlines(), 1):
         if not line.strip():
@@ -110,12 +137,14 @@ def from_records(path: Path) -> list[Entry]:
             raise ValueError(f"{p}:{n}: 'grasp' has {len(r['grasp'])} values; hand {spec.name!r} needs {spec.grasp_dim}")
         metrics = {k: r[k] for k in METRIC_KEYS if k in r and r[k] is not None}
         conv = r.get("conversation") or ([{"from": "human", "value": r["instruction"]}] if r.get("instruction") else [])
+        agent = str(r.get("agent") or run_agent)
+        name = agent or p.parent.name
         out.append(Entry(
             id=str(r.get("id", f"{name}-{n}")), source=name, hand=spec.name,
             object_id=r.get("object", r.get("object_id")), grasp=[float(x) for x in r["grasp"]],
             success=bool(r["success"]), category=r.get("category", ""), instruction=r.get("instruction", ""),
             level=r.get("level") or "", failure=r.get("failure", ""), conversations=[conv] if conv else [],
-            metrics=metrics))
+            metrics=metrics, agent=agent, judged_on=str(r.get("machine") or run_machine)))
     return out
 
 
@@ -130,18 +159,30 @@ def load_entries(source: str | Path) -> list[Entry]:
 
 
 def pick(entries: list[Entry], per_group: int, limit: int, seed: int = 0) -> list[Entry]:
-    """At most `per_group` entries per (source, object, hand), failures and successes mixed, then at
-    most `limit` in all, spread over the groups (seeded, so a rebuild shows the same grasps)."""
+    """At most `per_group` entries per (source, object, hand) and `limit` in all, spread round robin:
+    each next grasp comes from the group shown least so far, then from the least shown source, hand
+    and object, so that `--limit 6` of a dataset is six objects over the three hands, not two
+    bottles. Seeded (ties and the grasps of a group), so a rebuild shows the same grasps."""
     groups: dict[tuple, list[Entry]] = {}
     for e in entries:
         groups.setdefault((e.source, e.object_id, e.hand), []).append(e)
     rng = np.random.default_rng(seed)
-    chosen = []
-    for key in sorted(groups):
-        g = groups[key]
-        order = rng.permutation(len(g))
-        chosen.append([g[i] for i in order[:per_group]])
+    keys = sorted(groups)
+    queues = {k: [groups[k][i] for i in rng.permutation(len(groups[k]))[:per_group]] for k in keys}
+    order = [keys[i] for i in rng.permutation(len(keys))]  # the seeded tie break
+    shown: dict[tuple, int] = {}
+
+    def times(*key) -> int:
+        return shown.get(key, 0)
+
     out: list[Entry] = []
-    for k in range(per_group):  # round-robin over groups, so a small limit still covers many objects
-        out += [g[k] for g in chosen if k < len(g)]
-    return out[:limit]
+    while len(out) < limit:
+        left = [k for k in order if times("group", k) < len(queues[k])]
+        if not left:
+            break
+        k = min(left, key=lambda k: (times("group", k), times("source", k[0]), times("hand", k[2]),
+                                     times("object", k[1])))
+        out.append(queues[k][times("group", k)])
+        for key in (("group", k), ("source", k[0]), ("hand", k[2]), ("object", k[1])):
+            shown[key] = shown.get(key, 0) + 1
+    return out

@@ -39,7 +39,7 @@ header { background: #2b3440; color: #fff; padding: 10px 18px; }
 header a { color: #cfe3ff; }
 main { padding: 12px 18px; }
 .filters { display: flex; gap: 14px; flex-wrap: wrap; align-items: center; margin: 8px 0 14px; }
-.filters label { font-size: 14px; }
+.filters label { font-size: 14px; white-space: nowrap; }
 .group { background: #fff; border-radius: 6px; padding: 8px 12px; margin-bottom: 12px; }
 .group h2 { font-size: 16px; margin: 4px 0 8px; }
 .cards { display: flex; flex-wrap: wrap; gap: 10px; }
@@ -47,7 +47,12 @@ main { padding: 12px 18px; }
         overflow: hidden; background: #fafafa; }
 .card img { width: 240px; height: 240px; display: block; }
 .card .meta { padding: 4px 6px; font-size: 12px; }
+.card .line { white-space: nowrap; overflow: hidden; text-overflow: ellipsis; }  /* labels stay on one line */
 .ok { color: #187a2f; font-weight: 600; } .fail { color: #b02020; font-weight: 600; }
+.badge, .judged { white-space: nowrap; }
+.judged { color: #555; font-size: 0.8em; font-weight: normal; }
+.who { color: #555; }
+.note { color: #b02020; }
 .instr { color: #444; max-height: 3.6em; overflow: hidden; }
 .why { color: #b02020; font-size: 11px; }
 table.metrics td { padding: 1px 10px 1px 0; font-size: 14px; }
@@ -138,14 +143,48 @@ def _e(s) -> str:
     return html.escape(str(s), quote=True)
 
 
+def shown_success(e: Entry) -> bool | None:
+    """The verdict the pages show: the viewer's own re-simulation when there is one, else the stored one."""
+    return e.resim_success if e.resim_success is not None else e.success
+
+
 def _success_key(e: Entry) -> str:
-    return "unknown" if e.success is None else ("true" if e.success else "false")
+    ok = shown_success(e)
+    return "unknown" if ok is None else ("true" if ok else "false")
 
 
-def _badge(e: Entry) -> str:
-    if e.success is None:
+def stored_label(e: Entry) -> str:
+    """Where the stored verdict comes from, in words (a page says which verdict its badge is)."""
+    return f"stored verdict (judged on {e.judged_on or 'an unrecorded machine'})"
+
+
+def _mark(ok: bool | None) -> str:
+    if ok is None:
         return "<span>not judged</span>"
-    return '<span class="ok">&#10003; success</span>' if e.success else '<span class="fail">&#10007; failed</span>'
+    return '<span class="ok">&#10003; success</span>' if ok else '<span class="fail">&#10007; failed</span>'
+
+
+def _badge(e: Entry, short: bool = False) -> str:
+    """The shown verdict, labelled: "re-simulated here", or the stored verdict and its machine
+    (`short`: one word, for a card; the full label is its tooltip)."""
+    if e.resim_success is not None:
+        label = "re-simulated here"
+    else:
+        label = "stored" if short else stored_label(e)
+    return f'<span class="badge">{_mark(shown_success(e))} <span class="judged">{_e(label)}</span></span>'
+
+
+def _verdicts(e: Entry) -> str:
+    """Both verdicts of a grasp page, each saying where it was judged."""
+    stored = "" if e.success is None else ("success" if e.success else "failed" + (f": {e.failure}" if e.failure else ""))
+    label = stored_label(e)
+    out = f'<p><b>{_e(label[0].upper() + label[1:])}</b>: {_e(stored or "not judged")}</p>'
+    if e.resim_success is not None:
+        out += f'<p><b>Re-simulated here</b> (the default protocol, this machine): {_e(e.resim_outcome)}</p>'
+        if e.success is not None and e.resim_success != e.success:
+            out += ('<p class="note">The two verdicts differ: the badge shows the re-simulation; the stored one was '
+                    'judged elsewhere (another machine, protocol or object geometry).</p>')
+    return out
 
 
 def _fmt(v) -> str:
@@ -177,7 +216,8 @@ def write_pictures(e: Entry, asset, img_dir: Path) -> None:
 
 def write_animation(e: Entry, asset, img_dir: Path, envs: dict) -> str:
     """Re-simulate the grasp (default protocol, recorded) and write <name>_trial.gif; returns the
-    re-simulated outcome in words (it may differ from the record's when the protocol differs)."""
+    re-simulated outcome in words, also kept on the entry (it may differ from the stored verdict:
+    another machine, protocol or object geometry judged that one)."""
     from ..animation import save_trial_gif
     from ...envs.grasp_env import MultiGraspEnv
 
@@ -187,6 +227,7 @@ def write_animation(e: Entry, asset, img_dir: Path, envs: dict) -> str:
     env.reset(seed=0, options={"object": e.object_id})
     _, reward, _, _, info = env.step(np.asarray(e.grasp, dtype=np.float32))
     outcome = "success" if reward else f"failed: {info['failure']}"
+    e.resim_success, e.resim_outcome = bool(reward), outcome
     save_trial_gif(env.spec_hand, asset, env.last_trajectory, img_dir / f"{page_name(e)}_trial.gif",
                    result=outcome, size=(360, 360), max_frames=45)
     return outcome
@@ -214,7 +255,8 @@ def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: E
         nav.append(f'<a href="{page_name(prev)}.html">&larr; previous</a>')
     if nxt is not None:
         nav.append(f'<a href="{page_name(nxt)}.html">next &rarr;</a>')
-    rows = [("hand", spec.title), ("object", f"{e.object_id} ({e.category})"), ("source", e.source)]
+    rows = [("hand", spec.title), ("object", f"{e.object_id} ({e.category})"),
+            ("agent", e.agent) if e.agent else ("source", e.source)]
     rows += [(k, _fmt(v)) for k, v in e.metrics.items()]
     table = "".join(f"<tr><td>{_e(k)}</td><td>{_e(v)}</td></tr>" for k, v in rows)
     convs = ""
@@ -222,7 +264,6 @@ def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: E
         convs += "<div class=\"conv\">" + "".join(
             f'<div class="turn {"human" if t["from"] == "human" else "gpt"}"><b>{_e(t["from"])}:</b> '
             f'{_e(t["value"].replace("<point>", "").strip())}</div>' for t in turns) + "</div><hr>"
-    failure = f'<p class="fail">Why not: {_e(e.failure)}</p>' if e.failure else ""
     body = f"""<header>{' | '.join(nav)}</header>
 <main>
 <h1 style="font-size:20px">{_e(spec.title)} on {_e(e.object_id)} &nbsp; {_badge(e)}</h1>
@@ -231,7 +272,7 @@ def grasp_page(e: Entry, asset, n_object_meshes: int, prev: Entry | None, nxt: E
 <div class="info">
 <p><b>Instruction</b> ({_e(e.level or 'no level')}): {_e(e.instruction or '-')}</p>
 <p><b>Contacts</b>: {_e(e.contact_text or '-')}</p>
-{failure}
+{_verdicts(e)}
 <table class="metrics">{table}</table>
 <h3 style="font-size:15px">Conversation{'s' if len(e.conversations) > 1 else ''}</h3>
 {convs or '<p>-</p>'}
@@ -259,14 +300,45 @@ def _select(key: str, values: list[str]) -> str:
 
 
 def _summary(entries: list[Entry]) -> str:
+    """Grasps shown per source and hand, their stored success rate and, for those the viewer
+    re-simulated, how many held here."""
     rows = {}
     for e in entries:
-        r = rows.setdefault((e.source, e.hand), [0, 0])
+        r = rows.setdefault((e.source, e.hand), [0, 0, 0, 0])
         r[0] += 1
         r[1] += bool(e.success)
-    body = "".join(f"<tr><td>{_e(s)}</td><td>{_e(h)}</td><td>{n}</td><td>{k / n:.0%}</td></tr>"
-                   for (s, h), (n, k) in sorted(rows.items()))
-    return f'<table class="summary"><tr><th>source</th><th>hand</th><th>grasps shown</th><th>success</th></tr>{body}</table>'
+        if e.resim_success is not None:
+            r[2] += 1
+            r[3] += e.resim_success
+    resim = any(r[2] for r in rows.values())
+    body = "".join(f"<tr><td>{_e(s)}</td><td>{_e(h)}</td><td>{n}</td><td>{k / n:.0%}</td>"
+                   + (f"<td>{kr} of {nr}</td>" if resim and nr else "<td>-</td>" if resim else "") + "</tr>"
+                   for (s, h), (n, k, nr, kr) in sorted(rows.items()))
+    head = "<th>source</th><th>hand</th><th>grasps shown</th><th>success (stored verdict)</th>"
+    head += "<th>re-simulated here: held</th>" if resim else ""
+    return f'<table class="summary"><tr>{head}</tr>{body}</table>'
+
+
+def _who(e: Entry) -> str:
+    """Whose grasp a card shows: the agent of a record, the dataset (and generator) of a dataset grasp."""
+    if e.agent:
+        return f"agent: {e.agent}"
+    gen = e.metrics.get("generator")
+    return f"dataset: {e.source}" + (f" ({gen})" if gen else "")
+
+
+def _card_verdict(e: Entry) -> str:
+    """The card's verdict in full words (its tooltip)."""
+    if e.resim_success is not None:
+        return f"re-simulated here: {e.resim_outcome}"
+    return f"{stored_label(e)}: " + ("not judged" if e.success is None else "success" if e.success else "failed")
+
+
+def _card_failure(e: Entry) -> str:
+    """The failure under the shown verdict: the re-simulation's, else the stored one's."""
+    if e.resim_success is not None:
+        return e.resim_outcome.removeprefix("failed: ") if not e.resim_success else ""
+    return e.failure
 
 
 def index_page(entries: list[Entry], sources: list[str]) -> str:
@@ -284,8 +356,11 @@ def index_page(entries: list[Entry], sources: list[str]) -> str:
             f'<a class="card" href="grasps/{page_name(e)}.html" data-source="{_e(e.source)}" data-hand="{_e(e.hand)}" '
             f'data-category="{_e(e.category)}" data-success="{_success_key(e)}" data-level="{_e(e.level)}">'
             f'<img src="img/{page_name(e)}_thumb.png" loading="lazy" alt="{_e(e.id)}">'
-            f'<div class="meta">{_badge(e)} {_e(e.level)}<div class="instr">{_e(e.instruction or e.contact_text)}</div>'
-            + (f'<div class="why">{_e(e.failure)}</div>' if e.failure else "") + '</div></a>' for e in es)
+            f'<div class="meta"><div class="line" title="{_e(_card_verdict(e))}">{_badge(e, short=True)}{" &middot; " + _e(e.level) if e.level else ""}</div>'
+            f'<div class="line who">{_e(_who(e))}</div>'
+            f'<div class="instr">{_e(e.instruction or e.contact_text)}</div>'
+            + (f'<div class="why">{_e(_card_failure(e))}</div>' if _card_failure(e) else "") + '</div></a>'
+            for e in es)
         sections.append(f'<section class="group"><h2>{_e(obj)} ({_e(es[0].category)}) &middot; '
                         f'{_e(get_hand(hand).title)} &middot; {_e(source)} &middot; {len(es)}</h2>'
                         f'<div class="cards">{cards}</div></section>')
