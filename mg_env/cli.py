@@ -217,3 +217,16 @@ def run(main: Callable[[list[str] | None], int | None], argv: list[str] | None =
             raise
         print(f"{prog}: error: {message(e)}", file=sys.stderr)
         return 2
+
+
+def machine() -> str:
+    """The machine as results name it: CPU model and core count (e.g. "AMD EPYC, 2 cores")."""
+    model = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "")
+    except OSError:
+        pass
+    import platform
+
+    return f"{model or platform.processor() or platform.machine()}, {os.cpu_count()} cores"
