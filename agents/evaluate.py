@@ -32,7 +32,7 @@ import numpy as np
 
 from mg_env.cli import Parser, UsageError, about, int_at_least, make_folder, run
 from mg_env.datasets.conversations import main_part
-from mg_env.datasets import load_dataset
+from mg_env.datasets import load_dataset, resolve_dataset
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.metrics import chamfer_cm
@@ -61,6 +61,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="the judge's physics engine (mujoco: the second judge, same protocol)")
     p.add_argument("--num-envs", type=int_at_least(1), default=1,
                    help="envs side by side through mg_env.make_vec (processes)")
+    p.add_argument("--robust", type=int_at_least(0), default=0,
+                   help="also judge each grasp under K perturbations (mg_env.robust); robust Suc. = fraction held")
     p.add_argument("--name", default=None, help="row name in the tables (default: the agent name)")
     p.add_argument("--out", required=True, help="output folder (resumable)")
     p.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads (1: the machine is shared)")
@@ -98,7 +100,8 @@ def score(sample: Sample, grasp: Grasp, info: dict) -> dict:
         "pen_cm": float(m["penetration_cm"]), "q1": None if m["q1"] is None else float(m["q1"]),
         "on_part": on_part, "finger_jaccard": iou,
         "fingers": sorted(mc["contacts"]["fingers"]), "intention_state": "closed" if "metrics_closed" in info else "placed",
-        "clipped_joints": info["clipped_joints"],
+        "clipped_joints": info["clipped_joints"], "geometry": info.get("geometry"),
+        **({"robust_success": info["robustness"]} if "robustness" in info else {}),
     }
 
 
@@ -143,21 +146,26 @@ def check_run_config(out: Path, config: dict) -> None:
 class EnvJudge:
     """One in-process env per hand: reset to the sample's object + instruction, step its grasp."""
 
-    def __init__(self, hand: str, objects: list[str], protocol: str | None, engine: str = "physx"):
+    def __init__(self, hand: str, objects: list[str], protocol: str | None, engine: str = "physx", robust: int = 0):
         from mg_env.envs.grasp_env import MultiGraspEnv
 
         self.env = MultiGraspEnv(hand=hand, objects=objects, metrics="closed", engine=engine,
                                  **({"protocol": protocol} if protocol else {}))
         self.protocol = self.env.protocol
+        self.robust = robust  # K perturbed trials per grasp (mg_env.robust) besides the plain one; 0: none
 
     def observe(self, sample: Sample, seed: int) -> dict:
         return self.env.reset(seed=seed, options={"object": sample.object_id, "instruction": sample.instruction})[0]
 
     def judge(self, object_id: str, grasps: list[Grasp]) -> list[dict]:
         infos = []
+        from mg_env.robust import robust_verdict
+
         for g in grasps:  # env.step after env.step runs a fresh trial on the same object
             info = self.env.step(g)[4]
             info["sim_wall_s"] = self.env.last_wall_time
+            if self.robust:
+                info["robustness"] = robust_verdict(self.env, g, k=self.robust, seed=0)["robustness"]
             infos.append(info)
         return infos
 
@@ -214,10 +222,13 @@ class VecJudge:
 # --- the loop ----------------------------------------------------------------------------------------
 def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0, protocol: str | None = None,
              name: str | None = None, config: dict | None = None, progress: bool = True,
-             num_envs: int = 1, engine: str = "physx") -> dict:
+             num_envs: int = 1, engine: str = "physx", robust: int = 0) -> dict:
     """Judge `agent` on `samples` through env.step (one env per hand, or `num_envs` of them through
     mg_env.make_vec), append records to out/records.jsonl, write the summary files, return the summary.
-    protocol None = the env's default (the honest test); engine "mujoco" judges with the second engine."""
+    protocol None = the env's default (the honest test); engine "mujoco" judges with the second engine;
+    robust K > 0 also judges each grasp under K perturbations (mg_env.robust: "robust Suc." = fraction held)."""
+    if robust and num_envs > 1:
+        raise UsageError("--robust runs in one env per hand: use it without --num-envs")
     from tqdm import tqdm
 
     out = Path(out)
@@ -226,7 +237,7 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
     for hand in sorted({s.hand for s in samples}):
         agent.check_hand(hand)
     check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol or "env default", **(config or {}),
-                           **({"engine": engine} if engine != "physx" else {})})
+                           **({"engine": engine} if engine != "physx" else {}), **({"robust": robust} if robust else {})})
     path = out / "records.jsonl"
     done = {r["id"] for r in read_records(path)}
     todo = [s for s in samples if s.id not in done]
@@ -240,7 +251,7 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
         for (hand, object_id), group in groups.items():
             if hand not in judges:
                 objects = sorted({t.object_id for t in samples if t.hand == hand})
-                judges[hand] = (EnvJudge(hand, objects, protocol, engine) if num_envs <= 1
+                judges[hand] = (EnvJudge(hand, objects, protocol, engine, robust) if num_envs <= 1
                                 else VecJudge(hand, objects, protocol, num_envs, engine))
                 protocols.add(judges[hand].protocol)
             judge = judges[hand]
@@ -262,10 +273,34 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
     meta = {"seed": seed, "protocol": protocol or "env default", "engine": engine, **(config or {}),
             "env_protocols": sorted(protocols),
             "agent_stats": agent.stats(),  # of this invocation only (a resumed run counts its own part)
+            "reads_ground_truth": bool(agent.needs_ground_truth),  # the oracle: a ceiling, not a method
+            "geometry": geometry_of(records), "robust_k": robust,
             "n_clipped": sum(bool(r["clipped_joints"]) for r in records)}
     summary = summarise(records, name, meta=meta)
     write_outputs(summary, out)
     return summary
+
+
+def geometry_of(records: list[dict]) -> dict[str, str]:
+    """{object: geometry digest} the run's verdicts were made with (one per object, or a ValueError)."""
+    out: dict[str, str] = {}
+    for r in records:
+        g = r.get("geometry")
+        if g is not None and out.setdefault(r["object"], g) != g:
+            raise ValueError(f"records of {r['object']} were judged with two geometries ({out[r['object']]}, {g}): "
+                             "the object changed during the run; start a new --out")
+    return out
+
+
+def index_splits(agent) -> list[tuple[str, str]]:
+    """(dataset, split) of every retrieval index inside `agent` (its base too), for the scored-split check."""
+    out = []
+    cfg = getattr(agent, "config", None)
+    if isinstance(cfg, dict) and cfg.get("dataset") and cfg.get("split") and not cfg.get("leave_out_query"):
+        out.append((str(cfg["dataset"]), str(cfg["split"])))
+    if getattr(agent, "base", None) is not None:
+        out += index_splits(agent.base)
+    return out
 
 
 def act_on(agent: Agent, judge, s: Sample, seed: int, name: str) -> tuple[Grasp, dict]:
@@ -322,11 +357,18 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         flags = "--split/--objects" if a.objects else "--split"
         raise UsageError(f"{flags}: dataset {a.dataset} has no {a.split!r} samples for hand(s) {missing}")
+    for index_data, index_split in index_splits(agent):  # a retrieval scored on its own index is an oracle
+        same = resolve_dataset(index_data).resolve() == ds.root.resolve()
+        if same and (index_split in (a.split, "all") or a.split == "all"):
+            raise UsageError(f"--split {a.split}: the agent's retrieval index is built from the {index_split!r} split "
+                             "of the same dataset, so it would look up the answers; index another split "
+                             "(--agent-arg split=train) or pass --agent-arg leave_out_query=true")
     samples = subset(samples, a.limit, a.seed)
     config = {"dataset": str(Path(a.dataset).resolve()), "split": a.split, "hands": a.hands, "limit": a.limit,
+              "dataset_sha256": (ds.manifest.get("files", {}).get("grasps.parquet") or {}).get("sha256"),
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
     summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
-                       num_envs=a.num_envs, engine=a.engine)
+                       num_envs=a.num_envs, engine=a.engine, robust=a.robust)
     print((Path(a.out) / "table.md").read_text())
     print(f"{summary['n']} samples; files in {a.out}")
     return 0

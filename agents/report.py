@@ -25,7 +25,10 @@ HAND_TITLES = {"allegro": "Allegro", "shadow": "Shadow", "panda": "Panda"}
 TABLE_METRICS = (("cd_cm", "CD", 2), ("pen_cm", "Pen-d", 2), ("success", "Suc.", 2), ("q1", "Q1", 3))
 EXTRA_METRICS = (("on_part", "part hit (mid)", 2), ("finger_jaccard", "finger IoU (high)", 2),
                  ("time_s", "s / grasp", 3))
-ALL_METRICS = TABLE_METRICS + EXTRA_METRICS
+ROBUST_METRIC = ("robust_success", "robust Suc.", 2)  # fraction of K perturbed trials held (evaluate --robust)
+ALL_METRICS = TABLE_METRICS + EXTRA_METRICS + (ROBUST_METRIC,)
+# What a merged table's rows must share: the same samples judged the same way on the same geometry
+SAME_IN_A_TABLE = ("dataset_sha256", "split", "protocol", "engine")
 N_BOOTSTRAP = 1000  # resamples for the 95% intervals: +-0.01 on a 0.5 rate is well below the spread we report
 CONFIDENCE = 0.95
 
@@ -87,12 +90,14 @@ def summarise(records: list[dict], agent: str, meta: dict | None = None) -> dict
             groups.append(v)
             if field == "success":
                 lo, hi = wilson(int(v.sum()), len(v))
+            elif not len(v):
+                lo, hi = (math.nan, math.nan)
             else:
                 lo, hi = bootstrap_mean([v])
             out["hands"].setdefault(h, {})[field] = {
                 "mean": float(v.mean()) if len(v) else None, "lo": lo, "hi": hi, "n": int(len(v))}
         means = [g.mean() for g in groups if len(g)]
-        lo, hi = average_rate_interval(groups) if field == "success" else bootstrap_mean(groups)
+        lo, hi = average_rate_interval(groups) if field == "success" else bootstrap_mean(groups) if means else (math.nan, math.nan)
         out["average"][field] = {"mean": float(np.mean(means)) if means else None, "lo": lo, "hi": hi,
                                  "n": int(sum(len(g) for g in groups))}
     if out["average"]["time_s"]["n"]:
@@ -103,6 +108,11 @@ def summarise(records: list[dict], agent: str, meta: dict | None = None) -> dict
 # --- tables ------------------------------------------------------------------------------------------
 def _fmt(x, decimals: int) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{decimals}f}"
+
+
+def row_name(s: dict) -> str:
+    """The row's name; an agent that reads the samples' ground truth is marked (a ceiling, not a method)."""
+    return s["agent"] + (" (reads ground truth)" if s.get("meta", {}).get("reads_ground_truth") else "")
 
 
 def table_markdown(summaries: list[dict], hands: list[str] | None = None) -> str:
@@ -117,10 +127,11 @@ def table_markdown(summaries: list[dict], hands: list[str] | None = None) -> str
         for h, _ in cols:
             block = s["average"] if h == "average" else s["hands"].get(h, {})
             cells += [_fmt(block.get(f, {}).get("mean"), d) for f, _, d in TABLE_METRICS]
-        lines.append(f"| {s['agent']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row_name(s)} | " + " | ".join(cells) + " |")
+    robust = any(s["average"].get(ROBUST_METRIC[0], {}).get("n") for s in summaries)
     lines += ["", "| Method | n | " + " | ".join(f"{t} {m[1]}" for _, t in cols for m in EXTRA_METRICS[:2])
-              + " | s / grasp (mean) | s / grasp (median) |",
-              "|---|---|" + "---|" * (len(cols) * 2 + 2)]
+              + " | s / grasp (mean) | s / grasp (median) |" + "".join(f" {t} robust Suc. |" for _, t in cols if robust),
+              "|---|---|" + "---|" * (len(cols) * (3 if robust else 2) + 2)]
     for s in summaries:
         cells = []
         for h, _ in cols:
@@ -130,7 +141,11 @@ def table_markdown(summaries: list[dict], hands: list[str] | None = None) -> str
                 cells.append(f"{_fmt(m.get('mean'), d)} ({m.get('n', 0)})")
         t = s["average"]["time_s"]
         cells += [_fmt(t.get("mean"), 3), _fmt(t.get("median"), 3)]
-        lines.append(f"| {s['agent']} | {s['n']} | " + " | ".join(cells) + " |")
+        if robust:
+            for h, _ in cols:
+                block = s["average"] if h == "average" else s["hands"].get(h, {})
+                cells.append(_fmt(block.get(ROBUST_METRIC[0], {}).get("mean"), ROBUST_METRIC[2]))
+        lines.append(f"| {row_name(s)} | {s['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -141,8 +156,10 @@ def table_csv(summaries: list[dict]) -> str:
     for s in summaries:
         for h, block in [*s["hands"].items(), ("average", s["average"])]:
             for f, _, _ in ALL_METRICS:
+                if f not in block:  # a summary written before the metric existed
+                    continue
                 m = block[f]
-                w.writerow([s["agent"], h, f, m["mean"], m["lo"], m["hi"], m["n"]])
+                w.writerow([row_name(s), h, f, m["mean"], m["lo"], m["hi"], m["n"]])
     return buf.getvalue()
 
 
@@ -196,6 +213,25 @@ def load_run(folder: str | Path) -> dict:
         raise ValueError(f"{p} is not valid JSON ({e}): rerun agents.evaluate on {folder}") from None
 
 
+def check_comparable(summaries: list[dict], names: list[str]) -> None:
+    """One table compares runs of the same samples judged the same way: refuse runs that differ in the
+    dataset (its checksum), split, protocol or engine, or that judged an object with other geometry."""
+    metas = [s.get("meta", {}) for s in summaries]
+    for key in SAME_IN_A_TABLE:
+        values = {str(m.get(key, "physx" if key == "engine" else None)) for m in metas}
+        if len(values) > 1:
+            got = ", ".join(f"{n}: {m.get(key, 'physx' if key == 'engine' else None)}" for n, m in zip(names, metas))
+            raise ValueError(f"runs differ in {key} ({got}): one table compares runs of the same samples judged "
+                             "the same way; report them separately")
+    seen: dict[str, tuple[str, str]] = {}
+    for n, m in zip(names, metas):
+        for obj, g in (m.get("geometry") or {}).items():
+            first = seen.setdefault(obj, (g, n))
+            if first[0] != g:
+                raise ValueError(f"runs judged {obj} with other geometry ({first[1]}: {first[0]}, {n}: {g}); "
+                                 "re-run one of them on this machine's library")
+
+
 def replace_between_markers(path: Path, text: str, start: str = "<!-- table:start -->",
                             end: str = "<!-- table:end -->") -> None:
     doc = path.read_text()
@@ -215,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     with about("runs"):
         summaries = [load_run(r) for r in a.runs]
+        check_comparable(summaries, a.runs)
     md = table_markdown(summaries)
     print(md)
     if a.markdown:
