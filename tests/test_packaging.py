@@ -1,4 +1,5 @@
-"""The package as a user installs it: what the code reads ships inside the wheel, each folder is
+"""The package as a user installs it: what the code reads ships inside the wheel (pinned geometry, the
+datasets, the default checkpoints: a ~39 MB wheel), each folder is
 imported by one name (`mg_env`, `agents`, `dataset_tools`) in a checkout and from the wheel, and a
 non-editable install works outside the repo, from a virtualenv as well as from the system interpreter."""
 import os
@@ -72,6 +73,14 @@ print("grasps", len(ds.grasps), "conversations", len(ds.conversations))
 assert len(ds.grasps) == 1 and len(ds.conversations) >= 5
 from agents.samples import load_samples
 assert load_samples(out, split="all"), "no evaluation samples from the wheel's dataset tools"
+# the shipped data and default checkpoints come with the wheel: by name, from any folder
+v1 = load_dataset("multigraspset_v1")
+assert Path(v1.root).is_relative_to(sys.prefix) and len(v1.grasps) == 5188, (v1.root, len(v1.grasps))
+print("v1", len(v1.grasps))
+import mg_env.objects as O
+assert O.load_asset("mug_000").meta["collision"]["pinned"]
+assert make_agent("graspllm").model is not None and make_agent("cvae").name == "cvae"
+print("checkpoints ok")
 '''
 
 
@@ -92,6 +101,8 @@ def test_wheel_installs_and_works_outside_the_repo(tmp_path):
     dist_info = "-".join(wheel.name.split("-")[:2]) + ".dist-info"
     assert {n.split("/")[0] for n in names} == {"mg_env", "agents", "dataset_tools", dist_info}
     for must in ("mg_env/assets/phrasings/en.json", "mg_env/assets/contact_candidates/allegro.json",
+                 "mg_env/assets/geometry/mug_000.npz", "mg_env/_datasets/multigraspset_v1/grasps.parquet",
+                 "agents/checkpoints/graspllm_cpu_mix_v1/model.safetensors",
                  "mg_env/datasets/conversations.py", "agents/base.py", "dataset_tools/build.py"):
         assert must in names, must
     # torch, sapien, ... come from the running interpreter's site-packages (a .pth file in the new venv),
@@ -111,4 +122,4 @@ def test_wheel_installs_and_works_outside_the_repo(tmp_path):
            "PYTHONPATH": ""}
     r = subprocess.run([py, "-c", CHECK], cwd=work, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
-    assert "grasps 1" in r.stdout
+    assert "grasps 1" in r.stdout and "v1 5188" in r.stdout and "checkpoints ok" in r.stdout

@@ -234,13 +234,21 @@ def check_manifest(root: Path) -> dict | None:
 
 
 def dataset_dirs() -> list[Path]:
-    """Where named datasets live: $MG_ENV_DATASETS (os.pathsep-separated), then ./datasets (the checkout,
-    when run from its root as every command of the README is). Datasets are not package data: v1 is ~25 MB."""
+    """Where named datasets live: $MG_ENV_DATASETS (os.pathsep-separated), ./datasets, then the shipped
+    ones (the checkout's datasets/, or the wheel's copy: mg_env.paths)."""
     import os
+
+    from mg_env.paths import shipped_dir
 
     dirs = [Path(d) for d in os.environ.get("MG_ENV_DATASETS", "").split(os.pathsep) if d]
     if (Path.cwd() / "datasets").is_dir():
         dirs.append(Path.cwd() / "datasets")
+    try:
+        shipped = shipped_dir("datasets")
+        if shipped.resolve() not in [d.resolve() for d in dirs]:
+            dirs.append(shipped)
+    except FileNotFoundError:
+        pass
     return dirs
 
 
