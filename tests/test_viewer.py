@@ -175,6 +175,8 @@ def test_bad_records_name_the_missing_field(tmp_path):
     empty.mkdir()
     with pytest.raises(FileNotFoundError, match="records.jsonl"):
         load_entries(empty)
+    with pytest.raises(FileNotFoundError, match="name of a shipped dataset"):
+        load_entries("no_such_dataset")
 
 
 @pytest.mark.slow

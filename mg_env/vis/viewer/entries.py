@@ -149,10 +149,17 @@ def from_records(path: Path) -> list[Entry]:
 
 
 def load_entries(source: str | Path) -> list[Entry]:
-    """Entries of a dataset folder, a results folder or a records .jsonl file."""
+    """Entries of a dataset folder (or a shipped dataset's name, "multigraspset_v1"), a results folder or
+    a records .jsonl file."""
+    from mg_env.datasets import resolve_dataset
+
     source = Path(source)
     if not source.exists():
-        raise FileNotFoundError(f"{source} does not exist (give a dataset folder, a results folder or records.jsonl)")
+        try:
+            source = resolve_dataset(source)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{source} does not exist (give a dataset folder or the name of a shipped "
+                                    "dataset, a results folder or records.jsonl)") from None
     if source.is_dir() and (source / "grasps.parquet").exists():
         return from_dataset(source)
     return from_records(source)
