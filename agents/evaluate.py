@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_env.cli import Parser, UsageError, about, int_at_least, make_folder, run
+from mg_env.cli import Parser, UsageError, about, int_at_least, machine, make_folder, run
 from mg_env.datasets.conversations import main_part
 from mg_env.datasets import load_dataset, resolve_dataset
 from mg_env.grasp import Grasp
@@ -274,6 +274,7 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
             "env_protocols": sorted(protocols),
             "agent_stats": agent.stats(),  # of this invocation only (a resumed run counts its own part)
             "reads_ground_truth": bool(agent.needs_ground_truth),  # the oracle: a ceiling, not a method
+            "machine": machine(),  # CPU model and cores: verdicts are compared within one machine
             "geometry": geometry_of(records), "robust_k": robust,
             "n_clipped": sum(bool(r["clipped_joints"]) for r in records)}
     summary = summarise(records, name, meta=meta)

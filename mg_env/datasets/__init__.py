@@ -198,7 +198,9 @@ def write_manifest(root: Path, build: dict, counts: dict, geometry: dict[str, st
     """The finished marker: build parameters, counts, checksums of DATASET_FILES and the objects'
     geometry digests (`object_geometry`). Write it last."""
     root = Path(root)
-    doc = {"format": MANIFEST_FORMAT, "build": build, "counts": counts,
+    from mg_env.cli import machine
+
+    doc = {"format": MANIFEST_FORMAT, "build": build, "counts": counts, "machine": machine(),  # who judged the labels
            "files": {name: file_digest(root / name) for name in DATASET_FILES},
            **({"geometry": geometry} if geometry is not None else {})}
     atomic_write_bytes(root / MANIFEST, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
