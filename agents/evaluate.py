@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mg_env.cache import LOCK_FILE, folder_lock
 from mg_env.cli import Parser, UsageError, about, int_at_least, machine, make_folder, run
 from mg_env.datasets.conversations import main_part
 from mg_env.datasets import load_dataset, resolve_dataset
@@ -322,7 +323,7 @@ def act_on(agent: Agent, judge, s: Sample, seed: int, name: str) -> tuple[Grasp,
 
 def check_out(out: Path) -> None:
     """--out must be new, empty or a run of this command (its run.json): never a folder of other files."""
-    if out.is_dir() and any(out.iterdir()) and not (out / "run.json").exists():
+    if out.is_dir() and any(p.name != LOCK_FILE for p in out.iterdir()) and not (out / "run.json").exists():
         raise UsageError(f"--out {out} is not empty and holds no agents.evaluate run (run.json); "
                          "choose a new or empty folder")
     make_folder(out)
@@ -368,8 +369,9 @@ def main(argv: list[str] | None = None) -> int:
     config = {"dataset": str(Path(a.dataset).resolve()), "split": a.split, "hands": a.hands, "limit": a.limit,
               "dataset_sha256": (ds.manifest.get("files", {}).get("grasps.parquet") or {}).get("sha256"),
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
-    summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
-                       num_envs=a.num_envs, engine=a.engine, robust=a.robust)
+    with folder_lock(Path(a.out), "agents.evaluate run"):  # two runs into one folder would record samples twice
+        summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
+                           num_envs=a.num_envs, engine=a.engine, robust=a.robust)
     print((Path(a.out) / "table.md").read_text())
     print(f"{summary['n']} samples; files in {a.out}")
     return 0

@@ -23,25 +23,23 @@ not match. User errors (bad numbers, unknown hand or object, --out a file) print
 """
 from __future__ import annotations
 
-import fcntl
 import functools
 import hashlib
 import json
 import os
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from mg_env.cache import LOCK_FILE, folder_lock
 from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 
 from .card import empty_shard_reason
 from mg_env.datasets import BUILD_FILE  # written first: the build parameters; marks the folder as ours
 
 DEX_HANDS = ("allegro", "shadow")
-LOCK_FILE = ".lock"
 
 
 class BuildError(UsageError):
@@ -314,28 +312,10 @@ def _check_out(out: Path) -> None:
                          "refusing to write into it: choose a new or empty folder")
 
 
-@contextmanager
 def build_lock(out: Path):
-    """Hold DIR/.lock (fcntl, released by the OS even on kill -9) for the whole build."""
+    """Hold DIR/.lock for the whole build (mg_env.cache.folder_lock)."""
     make_folder(out)
-    f = open(out / LOCK_FILE, "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        who = f.read().strip() or "another process"
-        f.close()
-        raise BuildError(f"{out} is being written by another build ({who}); wait for it to finish "
-                         "or choose another --out") from None
-    try:
-        f.truncate(0)
-        f.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
-        f.flush()
-        yield
-    finally:
-        f.truncate(0)
-        fcntl.flock(f, fcntl.LOCK_UN)
-        f.close()
+    return folder_lock(out, "build")
 
 
 def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:

@@ -6,10 +6,15 @@ never leaves a half-written file behind.
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import tempfile
+import time
+from contextlib import contextmanager
 from pathlib import Path
+
+LOCK_FILE = ".lock"  # in a folder a long job writes: held (fcntl) for the whole job
 
 
 def cache_dir(*parts: str) -> Path:
@@ -42,3 +47,33 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_json(path: Path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+class FolderBusy(ValueError):
+    """Another process holds the folder's lock: a user error (two jobs writing one folder), said in one line."""
+
+
+@contextmanager
+def folder_lock(folder: Path, what: str):
+    """Hold FOLDER/.lock (fcntl, released by the OS even on kill -9) while a job writes the folder; a
+    second writer gets FolderBusy naming the holder, instead of records or shards written twice."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    f = open(folder / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip() or "another process"
+        f.close()
+        raise FolderBusy(f"{folder} is being written by another {what} ({who}); wait for it to finish "
+                         "or choose another --out") from None
+    try:
+        f.truncate(0)
+        f.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        f.flush()
+        yield
+    finally:
+        f.truncate(0)
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()

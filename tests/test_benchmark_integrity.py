@@ -56,3 +56,19 @@ def test_retrieval_indexed_on_the_scored_split_is_refused(tmp_path):
         _run(tmp_path, "r", "--agent", "retrieval", "--agent-arg", f"dataset={FIXTURE}", "--agent-arg", "split=all")
     _run(tmp_path, "loo", "--agent", "retrieval", "--agent-arg", f"dataset={FIXTURE}", "--agent-arg", "split=all",
          "--agent-arg", "leave_out_query=true")  # the query object never retrieved: allowed
+
+
+def test_a_second_evaluate_into_the_same_folder_is_refused(tmp_path):
+    """Two runs into one folder would record each sample twice: the second is refused, naming the holder."""
+    import fcntl
+
+    out = tmp_path / "run"
+    out.mkdir()
+    with open(out / ".lock", "a+") as held:  # what a running agents.evaluate holds
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242 since now\n")
+        held.flush()
+        with pytest.raises(ValueError, match=r"being written by another agents.evaluate run \(pid 4242"):
+            main(["--agent", "random", "--dataset", str(FIXTURE), "--split", "all", "--hands", "panda",
+                  "--limit", "1", "--out", str(out), "--no-progress"])
+    assert not (out / "records.jsonl").exists()
