@@ -117,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if not (Path(a.src) / "shards").is_dir():
         raise UsageError(f"src: {a.src} is not a dataset folder (no shards/)")
+    if Path(a.out).resolve() == Path(a.src).resolve():  # it would read the shards it is rewriting
+        raise UsageError(f"--out {a.out} is the source dataset; write the re-judged one to another folder")
     _check_out(Path(a.out))
     make_folder(a.out)
     print(json.dumps(rejudge(a.src, a.out, a.objects, a.workers), indent=1))

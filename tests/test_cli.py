@@ -96,6 +96,7 @@ CASES = [
     ("dataset_tools.rejudge", ["{empty}", "--out", "{out}"], "src: "),
     ("dataset_tools.rejudge", [FIXTURE, "--out", "{foreign}"], "--out"),
     ("dataset_tools.rejudge", [FIXTURE, "--out", "{out}", "--workers", "0"], "--workers"),
+    ("dataset_tools.rejudge", [FIXTURE, "--out", FIXTURE], "is the source dataset"),
     ("dataset_tools.recheck", ["{empty}"], "root: "),
     ("dataset_tools.recheck", [FIXTURE, "--per-hand", "0"], "--per-hand"),
     ("dataset_tools.merge", ["{empty}", "--out", "{out}"], "sources: "),
