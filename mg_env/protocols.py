@@ -124,11 +124,10 @@ def start_distances(ph: PhysicsConfig) -> list[float]:
     return [step * k for k in range(1, n + 1)]
 
 
-def clear_start(t: Trial, q_open: np.ndarray) -> float | None:
-    """How far back along the approach axis the open hand starts: the nearest of `start_distances`
-    at which it is clear of the object's collision model (no trial starts in collision: one that did
-    shoved the object before the grasp began), or None when none is."""
-    approach = t.grasp.to_matrix()[:3, :3] @ np.asarray(t.spec.approach)  # object frame = world rotation
+def clear_start(t: Trial, q_open: np.ndarray, approach: np.ndarray) -> float | None:
+    """How far back along the `approach` axis (object frame = world rotation) the open hand starts: the
+    nearest of `start_distances` at which it is clear of the object's collision model (no trial starts
+    in collision: one that did shoved the object before the grasp began), or None when none is."""
     for d in start_distances(t.physics):
         start = Grasp(t.spec.name, t.grasp.position - approach * d, t.grasp.rotation, q_open)
         if initial_penetration(t.spec, start, t.scene.asset) <= t.physics.approach_clearance:
@@ -145,11 +144,11 @@ def place_and_close(t: Trial) -> dict:
     placed = {"max_penetration": initial_penetration(spec, t.grasp, s.asset), "engine_penetration": float(engine_pen),
               "initial_contact_links": initial_links}
     q_open = spec.opened_pose(t.grasp.joints)
-    start = clear_start(t, q_open)
+    approach_world = t.T_grasp[:3, :3] @ np.asarray(spec.approach)
+    start = clear_start(t, q_open, approach_world)
     placed["pregrasp_distance"] = start
     if start is None:
         return {**placed, "closed_contact_links": []}
-    approach_world = t.T_grasp[:3, :3] @ np.asarray(spec.approach)
     T_pre = t.T_grasp.copy()
     T_pre[:3, 3] -= approach_world * start
     s.place_object()

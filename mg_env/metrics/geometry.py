@@ -135,6 +135,14 @@ class _HandGeom:
     box: np.ndarray | None = None  # mesh: (2, 3) bounds of the hull in the geom frame
 
 
+def hull_planes(hull) -> np.ndarray:
+    """(F, 4) face planes of a convex trimesh: unit normal n and offset d, inside where n.x <= d (the
+    triangles of one face share a plane: kept once)."""
+    n = np.asarray(hull.face_normals)
+    d = np.einsum("ij,ij->i", n, hull.vertices[hull.faces[:, 0]])
+    return np.unique(np.round(np.c_[n, d], 9), axis=0)
+
+
 @lru_cache(maxsize=None)
 def hand_geoms(spec: HandSpec) -> tuple[_HandGeom, ...]:
     import trimesh
@@ -148,9 +156,7 @@ def hand_geoms(spec: HandSpec) -> tuple[_HandGeom, ...]:
                       "mesh": lambda: np.linalg.norm(g.mesh_vertices, axis=1).max()}[g.type]()
             if g.type == "mesh":
                 hull = trimesh.Trimesh(g.mesh_vertices, process=False).convex_hull
-                n = np.asarray(hull.face_normals)
-                d = np.einsum("ij,ij->i", n, hull.vertices[hull.faces[:, 0]])
-                planes = np.unique(np.round(np.c_[n, d], 9), axis=0)
+                planes = hull_planes(hull)
                 box = np.asarray(hull.bounds, dtype=np.float64)
             else:
                 box = None

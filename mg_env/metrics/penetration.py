@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import PosedHand, as_spec_and_vector, hand_signed_distance, object_query, posed_hand
+from .geometry import PosedHand, as_spec_and_vector, hand_signed_distance, hull_planes, object_query, posed_hand
 
 AABB_MARGIN = 0.01  # m: object points farther than this from the hand's bounding box are skipped
 
@@ -62,10 +62,7 @@ class CollisionModel:
         import trimesh
 
         pieces = [trimesh.Trimesh(np.asarray(h, dtype=np.float64), process=False).convex_hull for h in hulls]
-        self.planes = []
-        for m in pieces:
-            n = np.asarray(m.face_normals)
-            self.planes.append(np.c_[n, np.einsum("ij,ij->i", n, m.vertices[m.faces[:, 0]])])  # inside: n.x <= d
+        self.planes = [hull_planes(m) for m in pieces]
         merged = trimesh.util.concatenate(pieces)
         self.points = np.asarray(trimesh.sample.sample_surface(merged, HULL_SAMPLES, seed=HULL_SEED)[0])
         self.lo, self.hi = merged.bounds
