@@ -22,7 +22,7 @@ def test_rejudge_drops_a_spoiled_grasp_and_keeps_the_rest(tmp_path):
     rows[0]["grasp"] = spoiled.tolist()
     write_parquet(shard, rows)
 
-    summary = rejudge(src, tmp_path / "dst", objects=["cube_6cm"], progress=False)
+    summary = rejudge(src, tmp_path / "dst", objects=["cube_6cm"], progress=False, robust_k=0, cross_check=None)
     panda = summary["panda"]
     assert panda["before"] == len(rows) and panda["after"] == len(rows) - 1
     assert panda["failures"] == {"no hand link touches the object after closing": 1}
@@ -34,6 +34,36 @@ def test_rejudge_drops_a_spoiled_grasp_and_keeps_the_rest(tmp_path):
     assert len(kept) == len(rows) - 1 and not any(np.allclose(g.vector, spoiled) for g in kept)
     card = json.loads((tmp_path / "dst" / "rejudge.json").read_text())
     assert card["per_hand"]["panda"]["after"] == len(rows) - 1
+
+
+def test_rejudge_with_a_margin_and_a_second_engine(tmp_path):
+    """--robust K keeps a grasp only if every perturbed trial holds it too; --cross-check counts
+    how often MuJoCo's single trial agrees, and the kept rows carry its verdict."""
+    src = tmp_path / "src"
+    shutil.copytree(FIXTURE, src)
+    shard = src / "shards" / "cube_6cm__panda.parquet"
+    rows = read_rows(shard)
+    far = np.asarray(rows[0]["grasp"])
+    far[0] += 0.3  # 30 cm away: both engines must reject it
+    rows[0]["grasp"] = far.tolist()
+    write_parquet(shard, rows)
+
+    summary = rejudge(src, tmp_path / "dst", objects=["cube_6cm"], hands=["panda"], progress=False,
+                      robust_k=2, cross_check="mujoco")
+    panda = summary["panda"]
+    assert panda["before"] == len(rows) and panda["after"] <= len(rows) - 1
+    e = panda["engines"]
+    assert e["tested"] == len(rows) and e["physx_held"] <= len(rows) - 1
+    assert e["agree"] >= 1  # the far grasp: both reject it
+    assert 0.0 <= e["agreement"] <= 1.0 and e["both_held"] <= e["physx_held"]
+    kept = read_rows(tmp_path / "dst" / "shards" / "cube_6cm__panda.parquet")
+    assert len(kept) == panda["after"]
+    for r in kept:
+        assert r["robustness"] == 1.0 and r["cross_check"] == "mujoco"
+        assert isinstance(r["cross_check_success"], bool)
+    n_not_robust = sum(n for why, n in panda["failures"].items() if why.startswith("not robust"))
+    assert panda["after"] + n_not_robust + sum(n for why, n in panda["failures"].items()
+                                                if not why.startswith("not robust")) == len(rows)
 
 
 def test_merge_takes_each_finished_object_once(tmp_path):

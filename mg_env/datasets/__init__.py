@@ -49,6 +49,8 @@ GRASP_SCHEMA = pa.schema([
     ("contact_text_detailed", pa.string()), ("contact_text_general", pa.string()),
     # second judge (build --cross-check, synth/cross_check.py); null when not cross-checked
     ("cross_check", pa.string()), ("cross_check_success", pa.bool_()), ("cross_check_failure", pa.string()),
+    # fraction of the K perturbed trials held when the label was made with a margin (rejudge --robust); null before
+    ("robustness", pa.float64()),
 ])
 
 
@@ -115,6 +117,7 @@ class GraspRecord:
     cross_check: str | None = None  # the second engine, None when the build did not cross-check
     cross_check_success: bool | None = None
     cross_check_failure: str | None = None
+    robustness: float | None = None  # held fraction of the perturbed trials at labelling; None: one trial
 
     @property
     def grasp(self) -> Grasp:
