@@ -195,3 +195,20 @@ def test_signed_distance_sign_is_robust_where_one_ray_fails():
         + np.einsum("pfi,pfi->pf", c, a) * lb
     winding = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
     assert inside[clear].any() and (inside[clear] == (np.abs(winding) > 0.5)).all()
+
+
+@pytest.mark.parametrize("hand", ["allegro", "shadow"])
+def test_q1_of_a_grasp_turned_about_a_symmetric_objects_axis(hand):
+    """Q1 is a property of the contacts: the reference grasp on the cylinder, turned about the
+    cylinder's axis, sees the same surface and must read the same Q1 (within 10 %; it read 0.0142 vs
+    0.0097 for Shadow when the cylinder's collision model was a per-machine hull set)."""
+    from mg_env.hands import HANDS
+    from mg_env.objects import load_asset
+    from mg_env.reference_grasps import good_grasps, rotated_about_z
+
+    obj, g = good_grasps()[hand]
+    asset = load_asset(obj)
+    q = q1(HANDS[hand], g, asset)
+    assert q > 0.0
+    for deg in (45, 90, 200):
+        assert q1(HANDS[hand], rotated_about_z(g, np.radians(deg)), asset) == pytest.approx(q, rel=0.10), deg
