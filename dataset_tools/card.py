@@ -218,7 +218,8 @@ def dataset_card(s: dict) -> str:
                  f"{sum(d['tested'] for d in tot)} | {sum(d['physics_success'] for d in tot)} | - |")
     lines += ["", "Objects: with at least one kept grasp. Acceptance = kept / physically tested candidates (kept: env "
               "success and initial penetration <= 3 mm).", ""]
-    lines += _split_lines(s) + _conversation_lines(s) + _recheck_lines(s) + card_lines(s.get("cross_check", {}))
+    lines += _split_lines(s) + _conversation_lines(s) + _rejudge_lines(s) + _recheck_lines(s)
+    lines += card_lines(s.get("cross_check", {}))
     lines += _coverage_lines(s) + _quality_lines(s) + _time_lines(s) + _part_lines(s)
     return "\n".join(lines)
 
@@ -278,6 +279,37 @@ def _recheck_lines(s: dict) -> list[str]:
              "new env (a fresh SAPIEN scene, as a user loads it): anything below 1.00 is a determinism bug.", "",
              "| Hand | Re-simulated | Held again |", "|---|---|---|"]
     lines += [f"| {h} | {d['n']} | {d['success']:.2f} |" for h, d in _in_order(r, s["hands"])]
+    return lines + [""]
+
+
+def _rejudge_lines(s: dict) -> list[str]:
+    """What `dataset_tools.rejudge` kept of its source (survival and why the rest failed, per hand) and
+    how often MuJoCo's single trial agreed with PhysX's on the grasps it re-judged."""
+    r = s.get("rejudge")
+    if not r:
+        return []
+    hands = [h for h in s["hands"] if h in r["per_hand"]]
+    k = r.get("robust_k") or 0
+    rule = (f"kept only if it held in the single trial and in all {k} perturbed trials of `mg_env.robust` "
+            "(wrist +-1 mm / +-1 deg, friction and mass +-10 %, seeded by the grasp's own numbers)" if k else
+            "kept if it held in the single trial")
+    lines = [f"## Re-judged from {Path(r['source']).name}", "",
+             f"Every grasp of the source went through `env.step` again (`python -m dataset_tools.rejudge`, "
+             f"pinned object geometry, geometric initial penetration, clear start) and was {rule}.", "",
+             "| Hand | Before | Kept | Survival | Most common failures |", "|---|---|---|---|---|"]
+    for h in hands:
+        d = r["per_hand"][h]
+        top = ", ".join(f"{why} ({n})" for why, n in list(d["failures"].items())[:3])
+        lines.append(f"| {h} | {d['before']} | {d['after']} | {d['survival']:.2f} | {top} |")
+    eng = [(h, r["per_hand"][h]["engines"]) for h in hands if "engines" in r["per_hand"][h]]
+    if eng:
+        lines += ["", "Engine agreement on the source's grasps (the single trial of each engine, the same protocol):", "",
+                  "| Hand | Grasps | PhysX = MuJoCo | Past the penetration rule | PhysX = MuJoCo there | "
+                  "MuJoCo holds too (of PhysX-held) | MuJoCo holds, PhysX drops |", "|---|---|---|---|---|---|---|"]
+        for h, e in eng:
+            lines.append(f"| {h} | {e['tested']} | {e['agreement']:.2f} | {e['past_penetration']} | "
+                         f"{e['agreement_past_penetration']:.2f} | {e['both_held']}/{e['physx_held']} | "
+                         f"{e['mujoco_held_physx_rejected']}/{e['physx_rejected_past_penetration']} |")
     return lines + [""]
 
 
@@ -402,6 +434,8 @@ def folder_stats(root: Path) -> dict:
         s["splits"] = split_counts(read_rows(root / "grasps.parquet"), s["hands"])
     if "recheck" not in s and (root / "recheck.json").exists():
         s["recheck"] = json.loads((root / "recheck.json").read_text())
+    if "rejudge" not in s and (root / "rejudge.json").exists():
+        s["rejudge"] = json.loads((root / "rejudge.json").read_text())
     return s
 
 

@@ -24,6 +24,7 @@ from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 from mg_env.physics import ROBUST_K
 
 from .build import BUILD_FILE, _check_out, finalize, grasp_row, shard_name, shard_rows
+from .card import folder_stats, refresh_manifest_card, write_card
 from .merge import HANDS, complete_objects
 
 
@@ -149,8 +150,11 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
             engines.update(s["rejudged"].get("engines", {}))
         summary[h] = {"before": before, "after": after, "survival": after / before if before else 0.0,
                       "failures": dict(fails.most_common()), **({"engines": agreement_shares(engines)} if engines else {})}
-    atomic_write_json(dst / "rejudge.json", {"source": str(src), "objects": complete, "per_hand": summary})
+    atomic_write_json(dst / "rejudge.json", {"source": str(src), "objects": complete, "robust_k": robust_k,
+                                             "cross_check": cross_check, "per_hand": summary})
     finalize(dst, complete, hands, seed, request=request)
+    write_card(dst, folder_stats(dst))  # with the re-judge's own section
+    refresh_manifest_card(dst)
     return summary
 
 

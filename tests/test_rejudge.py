@@ -61,6 +61,9 @@ def test_rejudge_with_a_margin_and_a_second_engine(tmp_path):
     for r in kept:
         assert r["robustness"] == 1.0 and r["cross_check"] == "mujoco"
         assert isinstance(r["cross_check_success"], bool)
+    card = (tmp_path / "dst" / "README.md").read_text()
+    assert "## Re-judged from src" in card and "all 2 perturbed trials" in card and "PhysX = MuJoCo" in card
+    load_dataset(tmp_path / "dst")  # the manifest's checksum of the rewritten card still holds
     n_not_robust = sum(n for why, n in panda["failures"].items() if why.startswith("not robust"))
     assert panda["after"] + n_not_robust + sum(n for why, n in panda["failures"].items()
                                                 if not why.startswith("not robust")) == len(rows)
