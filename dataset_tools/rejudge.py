@@ -23,7 +23,7 @@ from pathlib import Path
 from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 from mg_env.physics import ROBUST_K
 
-from .build import BUILD_FILE, _check_out, finalize, grasp_row, shard_name, shard_rows
+from .build import BUILD_FILE, _check_out, _die_with_parent, finalize, grasp_row, shard_name, shard_rows
 from .card import folder_stats, refresh_manifest_card, write_card
 from .merge import HANDS, complete_objects
 
@@ -127,7 +127,10 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        import os
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
             for f in as_completed([ex.submit(rejudge_shard, str(src), str(dst), o, h, robust_k, cross_check) for o, h in pairs]):
                 stats.append(f.result())
                 bar.update(1)
