@@ -18,7 +18,12 @@ parts are unioned (manifold3d), every face of the union is labelled with its nea
 is centred (bounding-box centre at the origin) and, with --target-size, scaled so that its largest
 extent is that many metres. An object that falls apart into disconnected pieces is refused unless
 --allow-pieces. Anything that cannot be fixed raises ValueError naming the file, the part and the
-problem, and what to do about it. Each import prints its size, volume, density, mass and pieces.
+problem, and what to do about it. Each import prints its size, volume, density, mass and pieces, the
+repairs made (every hole filled), and warns (MeshImportWarning) when the object seems to lie on its side
+under the chosen --up (naming the --up that would stand it) or is implausibly heavy for its size.
+One import of an id runs at a time (a lock per library entry); --overwrite says that datasets built on
+the old geometry will warn when loaded. A MuJoCo object XML (PATH ending in .xml) is handed to
+dataset_tools.import_mjcf.
 """
 from __future__ import annotations
 
@@ -31,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mg_env.cli import Parser, float_in, positive_float, run
+from mg_env.cli import Parser, UsageError, float_in, positive_float, run
 
 MESH_EXTS = {".obj", ".stl", ".glb", ".gltf", ".ply", ".off"}
 UNITS = {"mm": 0.001, "cm": 0.01, "m": 1.0}
@@ -45,6 +50,27 @@ SIZE_WARN = (0.02, 0.40)  # m: what the three hands can hold (a 2 cm pinch to a 
 DENSITY_RANGE = (10.0, 23000.0)
 MAX_GAPS = 6  # pieces whose distance to the rest is measured and named in messages
 FAN_PLANARITY = 0.1  # a hole is fan-filled when its loop deviates from a plane by < 10% of its size
+# An id names the library folder, its hidden temp folder (id + ~30 characters) and the dataset shard files
+# (<id>__<hand>.parquet): 100 characters stay well inside the 255-byte file-name limit of Linux file systems.
+MAX_ID_CHARS = 100
+# Up-axis sanity (check_up): the object "stands" under an up axis when, set on a table that way, it tips
+# over only past STAND_TIP_DEG (the angle between the vertical and the line from its centre of mass to the
+# nearest edge of its base): a 4 x 10 cm bottle on its base tips at ~22 deg, a 6 x 12 cm can at ~27, a mug
+# at ~40. The chosen up looks wrong when a quarter turn would stand it that well and at least UP_TIP_RATIO
+# times as firmly as it rests now (on its round side a can rolls: ~7 deg). A quarter turn only: a flip
+# (+z -> -z) stands most objects too (a bowl on its rim), so it says nothing about the file's axes.
+# Checked on the whole procedural library (built upright, tools lying): no warning with these values; the
+# closest are hammers (their head end stands at <= 16 deg).
+STAND_TIP_DEG = 20.0
+UP_TIP_RATIO = 2.0
+# The base is the hull's points within 0.5% of the object's size of its lowest point (0.6 mm for a 12 cm
+# object): a tessellation's or a scan's unevenness, not a tilt (at 1%, a lying can's strip of "base" is
+# wide enough to pass for a stable side).
+BASE_TOLERANCE = 0.005
+# Mass sanity: heavier than this is implausible for an object one hand holds (the heaviest procedural object,
+# kettle_001, is 0.79 kg; a full 2-litre bottle is ~2 kg): usually a hollow object (a bowl, a kettle) modelled
+# solid at a solid material's density. A warning: pass --mass with the real mass (or --density).
+MAX_PLAUSIBLE_MASS_KG = 2.0
 
 
 class MeshImportWarning(UserWarning):
@@ -172,7 +198,7 @@ def _fan_fill(mesh: trimesh.Trimesh, notes: list[str]) -> trimesh.Trimesh:
     fill_holes does not do beyond quads). A hole that is not planar is left for the error message."""
     loops, _ = _boundary_loops(mesh)
     verts, faces = list(mesh.vertices), [mesh.faces]
-    for loop in loops:
+    for loop in loops:  # each filled hole adds its centroid: index the vertices added so far too
         v = mesh.vertices[loop]
         c = v.mean(0)
         _, s, vt = np.linalg.svd(v - c)
@@ -181,16 +207,27 @@ def _fan_fill(mesh: trimesh.Trimesh, notes: list[str]) -> trimesh.Trimesh:
             continue
         ci = len(verts)
         tris = np.array([[loop[(i + 1) % len(loop)], loop[i], ci] for i in range(len(loop))])
-        pts = np.vstack([mesh.vertices, c])
+        pts = np.vstack([np.asarray(verts), c])
         n = np.cross(pts[tris[:, 1]] - pts[tris[:, 0]], pts[tris[:, 2]] - pts[tris[:, 0]]) @ normal
         if not (np.all(n > 0) or np.all(n < 0)):  # not star-shaped from the centroid: a fan would fold
             continue
-        notes.append(f"filled a hole ({_hole_text(mesh, loop)})")
+        notes.append(f"filled a hole of {_hole_text(mesh, loop)} with a fan of {len(loop)} triangles")
         verts.append(c)
         faces.append(tris)
     if len(faces) == 1:
         return mesh
     return trimesh.Trimesh(np.asarray(verts), np.vstack(faces), process=True)
+
+
+def _fill_small_holes(m: trimesh.Trimesh, notes: list[str]) -> None:
+    """trimesh's fill_holes (triangles and quads) in place, with a note for each hole it closed."""
+    before, n_open = _boundary_loops(m)
+    texts = [_hole_text(m, lp) for lp in before]
+    trimesh.repair.fill_holes(m)
+    still = set() if m.is_watertight else {frozenset(lp) for lp in _boundary_loops(m)[0]}
+    notes += [f"filled a hole of {t}" for lp, t in zip(before, texts) if frozenset(lp) not in still]
+    if not before and m.is_watertight:  # open edges that form no simple loop, closed all the same
+        notes.append(f"filled holes of {n_open} open edges in all")
 
 
 def repair(mesh: trimesh.Trimesh, what: str, notes: list[str] | None = None) -> trimesh.Trimesh:
@@ -206,7 +243,7 @@ def repair(mesh: trimesh.Trimesh, what: str, notes: list[str] | None = None) -> 
     m.update_faces(m.unique_faces())
     m.remove_unreferenced_vertices()
     if not m.is_watertight:
-        trimesh.repair.fill_holes(m)
+        _fill_small_holes(m, notes)
     if not m.is_watertight:
         trimesh.repair.fix_winding(m)
         m = _fan_fill(m, notes)
@@ -311,14 +348,19 @@ def resolve_density(category: str, density: float | None, mass: float | None, vo
         return float(CATEGORIES[category].density), f"category {category!r}"
     msg = (f"density {DEFAULT_DENSITY:g} kg/m^3 (the default: {category!r} is not a built-in category; "
            "pass --density or --mass for a true mass)")
-    warnings.warn(msg, MeshImportWarning, stacklevel=3)
+    warnings.warn(msg, MeshImportWarning, stacklevel=4)  # the caller of import_mesh
     return DEFAULT_DENSITY, "default (unknown category; pass --density or --mass)"
 
 
-def check_object_id(object_id: str) -> str:
+def check_object_id(object_id: str, flag: str = "--id") -> str:
+    """An id as given: lower-case letters, digits and '_', at most MAX_ID_CHARS (it names files)."""
+    if len(object_id) > MAX_ID_CHARS:
+        raise ValueError(f"{flag} is {len(object_id)} characters long; an id has at most {MAX_ID_CHARS} "
+                         "(it names the library folder and the dataset files)" +
+                         ("" if flag == "--id" else ": pass a shorter --id"))
     oid = _slug(object_id)
     if oid != object_id:
-        raise ValueError(f"--id {object_id!r} is not a valid id (lower-case letters, digits and '_'); "
+        raise ValueError(f"{flag} {object_id!r} is not a valid id (lower-case letters, digits and '_'); "
                          f"did you mean {oid!r}?")
     return oid
 
@@ -327,6 +369,13 @@ def solid_parts(path: Path, parts: list[str] | None, scale: float, up: str,
                 notes: list[str]) -> tuple[dict[str, trimesh.Trimesh], str]:
     """The selected parts of `path` in metres, +z up, each repaired to a watertight solid; and the up
     axis used. What repair changed is appended to `notes`."""
+    placed, up_used = placed_parts(path, parts, scale, up)
+    return {name: repair(m, f"{src} (part {name!r})", notes) for name, (m, src) in placed.items()}, up_used
+
+
+def placed_parts(path: Path, parts: list[str] | None, scale: float,
+                 up: str) -> tuple[dict[str, tuple[trimesh.Trimesh, Path]], str]:
+    """{part: (mesh in metres, +z up, not yet repaired; its file)} of the selected parts, and the up axis used."""
     raw = read_parts(path)
     if parts:
         want = [_slug(p) for p in parts]
@@ -337,14 +386,91 @@ def solid_parts(path: Path, parts: list[str] | None, scale: float, up: str,
             raise ValueError(f"{path}: parts {missing} not found; the file/folder has parts {sorted(raw)}")
         raw = {p: raw[p] for p in want}
     rot, up_used = up_transform(up, path)
-    meshes = {}
+    placed = {}
     for name, (m, src) in raw.items():
         check_finite(m, f"{src} (part {name!r})")
         m = m.copy()
         m.apply_scale(scale)
         m.apply_transform(rot)
-        meshes[name] = repair(m, f"{src} (part {name!r})", notes)
-    return meshes, up_used
+        placed[name] = (m, src)
+    return placed, up_used
+
+
+def _size_error(path: Path, size: float, units: str, scale: float) -> ValueError:
+    """The object's size is outside SIZE_RANGE: say so, and which --units would make it graspable."""
+    fits = [u for u in sorted(UNITS, key=UNITS.get)
+            if SIZE_WARN[0] <= size / UNITS[units] * UNITS[u] <= SIZE_WARN[1]] if scale == 1.0 else []
+    hint = " or ".join(f"--units {u}, which makes it {100 * size / UNITS[units] * UNITS[u]:.3g} cm" for u in fits)
+    return ValueError(f"{path}: object is {size:.4g} m across after --units {units} --scale {scale:g}; expected "
+                      f"{SIZE_RANGE[0]}-{SIZE_RANGE[1]} m (wrong --units? {'did you mean ' + hint + '? ' if hint else ''}"
+                      "or use --target-size)")
+
+
+_AXIS_NAMES = {(0, 1): "x", (0, -1): "-x", (1, 1): "y", (1, -1): "-y", (2, 1): "z", (2, -1): "-z"}
+
+
+def tip_angle(mesh: trimesh.Trimesh, up: np.ndarray) -> float:
+    """Degrees the object, set on a table with `up` vertical, can be tilted before it tips over: the angle
+    at the centre of mass between the vertical and the nearest edge of its base (BASE_TOLERANCE). Negative:
+    it falls at once; about 0: it rests on an edge or a line (rolls)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = mesh.convex_hull.vertices
+    h = v @ up
+    base = v[h <= h.min() + BASE_TOLERANCE * float(mesh.extents.max())]
+    e1 = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    c = np.asarray(mesh.center_mass)
+    try:
+        eq = ConvexHull(np.c_[base @ e1, base @ e2]).equations
+        inside = float(np.min(-(eq[:, :2] @ np.array([c @ e1, c @ e2]) + eq[:, 2])))
+    except (QhullError, ValueError):  # a base of one point or a line
+        inside = 0.0
+    return float(np.degrees(np.arctan2(inside, c @ up - h.min())))
+
+
+def check_up(mesh: trimesh.Trimesh, up_used: str, path: Path) -> str | None:
+    """A warning text when the object lies on its side under `up_used` but a quarter turn (another --up)
+    would stand it (STAND_TIP_DEG, UP_TIP_RATIO); None when it looks upright."""
+    now = tip_angle(mesh, np.array([0.0, 0.0, 1.0]))
+    rot, _ = up_transform(up_used, path)
+    best = None
+    for axis in (0, 1):
+        for sign in (1, -1):
+            d = np.zeros(3)
+            d[axis] = sign
+            t = tip_angle(mesh, d)
+            if best is None or t > best[0] + 1e-6:  # a tie (a symmetric object): the positive axis
+                best = (t, d)
+    t, d = best
+    if t < STAND_TIP_DEG or t < UP_TIP_RATIO * max(now, 0.0):
+        return None
+    file_axis = rot[:3, :3].T @ d  # the file's axis that the quarter turn would put up
+    k = int(np.argmax(np.abs(file_axis)))
+    flag = _AXIS_NAMES[(k, int(np.sign(file_axis[k])))]
+    return (f"{path}: with --up {up_used} the object seems to lie on its side (it tips over at {now:.0f} deg), "
+            f"but with --up {flag} it would stand on a base (tips at {t:.0f} deg): if it should stand, import it "
+            f"again with --up {flag} --overwrite")
+
+
+def check_mass(mass: float, size: float, density_source: str, path: Path) -> str | None:
+    """A warning text when the mass is implausible for an object a hand holds (MAX_PLAUSIBLE_MASS_KG)."""
+    if mass <= MAX_PLAUSIBLE_MASS_KG:
+        return None
+    return (f"{path}: mass {mass:.2f} kg ({100 * size:.1f} cm across, density from {density_source}) is more than "
+            f"the {MAX_PLAUSIBLE_MASS_KG:g} kg an object held in one hand plausibly weighs: a hollow object "
+            "modelled solid? pass --mass with its real mass (or --density)")
+
+
+def entry_lock(root: Path, object_id: str):
+    """Hold the library entry's lock (ROOT/.locks/<id>.lock) for one import: a second import of the same
+    id at the same time gets a one-line FolderBusy instead of replacing the first or deleting its files."""
+    from mg_env.cache import exclusive_lock
+
+    return exclusive_lock(Path(root) / ".locks" / f"{object_id}.lock",
+                          f"{Path(root) / object_id} is being imported by another process ({{who}}); wait for it "
+                          "to finish, or choose another --id")
 
 
 def import_mesh(path, category: str, parts: list[str] | None = None, units: str = "m",
@@ -354,8 +480,7 @@ def import_mesh(path, category: str, parts: list[str] | None = None, units: str 
                 allow_pieces: bool = False) -> str:
     """Import `path` into the library; returns the new object id (details in its meta.json)."""
     from mg_env.objects import CATEGORIES, PRIMITIVES
-    from mg_env.objects.library import library_root, write_library_object
-    from mg_env.objects.procedural import assemble
+    from mg_env.objects.library import library_root
 
     path = Path(path)
     if units not in UNITS:
@@ -366,16 +491,41 @@ def import_mesh(path, category: str, parts: list[str] | None = None, units: str 
         raise ValueError(f"--target-size is the largest extent in metres, within {SIZE_RANGE[0]}-{SIZE_RANGE[1]}; "
                          f"got {target_size}")
     check_mass_args(density, mass)
-    oid = check_object_id(object_id) if object_id else f"{_slug(category)}_{_slug(path.stem)}"
+    oid = (check_object_id(object_id) if object_id else
+           check_object_id(f"{_slug(category)}_{_slug(path.stem)}", "the id made of --category and the file name"))
     category = _slug(category)
     root = Path(library) if library is not None else library_root()
     builtin = oid in PRIMITIVES or (oid.rpartition("_")[0] in CATEGORIES and oid.rpartition("_")[2].isdigit())
     if builtin:
         raise ValueError(f"id {oid!r} is reserved for a built-in object; pass --id")
-    if (root / oid / "meta.json").exists() and not overwrite:
-        raise ValueError(f"{root / oid} already exists (use --overwrite or another --id)")
+    with entry_lock(root, oid):  # from the existence check to the swap: one import of this id at a time
+        if (root / oid / "meta.json").exists() and not overwrite:
+            raise ValueError(f"{root / oid} already exists (use --overwrite or another --id)")
+        _import_locked(path, category, parts, units, root, oid, density, scale=scale, up=up,
+                       target_size=target_size, mass=mass, allow_pieces=allow_pieces)
+    return oid
+
+
+def _import_locked(path: Path, category: str, parts: list[str] | None, units: str, root: Path, oid: str,
+                   density: float | None, *, scale: float, up: str, target_size: float | None,
+                   mass: float | None, allow_pieces: bool) -> None:
+    """The import itself (`import_mesh`, holding the entry's lock)."""
+    import mg_env.objects as objects
+    from mg_env.objects.library import write_library_object
+    from mg_env.objects.procedural import assemble
+
     notes: list[str] = []
-    meshes, up_used = solid_parts(path, parts, UNITS[units] * scale, up, notes)
+    placed, up_used = placed_parts(path, parts, UNITS[units] * scale, up)
+    lo = np.min([m.bounds[0] for m, _ in placed.values()], axis=0)
+    hi = np.max([m.bounds[1] for m, _ in placed.values()], axis=0)
+    raw_size = float((hi - lo).max())
+    if target_size is not None and raw_size > 0:  # before repair: a mesh in wrong units is rescued, not "degenerate"
+        for m, _ in placed.values():
+            m.apply_scale(target_size / raw_size)
+        scale *= target_size / raw_size
+    elif not SIZE_RANGE[0] <= raw_size <= SIZE_RANGE[1]:
+        raise _size_error(path, raw_size, units, scale)
+    meshes = {name: repair(m, f"{src} (part {name!r})", notes) for name, (m, src) in placed.items()}
     names = list(meshes)
     mesh, labels = assemble(meshes, names, what=str(path))
     size = float(mesh.extents.max())
@@ -383,12 +533,11 @@ def import_mesh(path, category: str, parts: list[str] | None = None, units: str 
         mesh.apply_scale(target_size / size)
         scale, size = scale * target_size / size, target_size
     if not SIZE_RANGE[0] <= size <= SIZE_RANGE[1]:
-        raise ValueError(f"{path}: object is {size:.4g} m across after --units {units} --scale {scale:g}; "
-                         f"expected {SIZE_RANGE[0]}-{SIZE_RANGE[1]} m (wrong --units? or use --target-size)")
+        raise _size_error(path, size, units, scale)
     if not SIZE_WARN[0] <= size <= SIZE_WARN[1]:
         warnings.warn(f"{path}: object is {100 * size:.1f} cm across, outside the {100 * SIZE_WARN[0]:g}-"
                       f"{100 * SIZE_WARN[1]:g} cm the hands can grasp; check --units / --scale / --target-size",
-                      MeshImportWarning, stacklevel=2)
+                      MeshImportWarning, stacklevel=3)
     ps = pieces(mesh, labels, names)
     if len(ps) > 1:
         msg = (f"{path}: the object falls apart into {len(ps)} disconnected pieces: {_pieces_text(ps)}. "
@@ -397,17 +546,22 @@ def import_mesh(path, category: str, parts: list[str] | None = None, units: str 
             raise ValueError(msg + "; move them so they touch, import fewer --parts, or pass --allow-pieces "
                                    "to import the pieces as one rigid object anyway")
         notes.append(msg)
-        warnings.warn(msg + " (imported anyway: --allow-pieces)", MeshImportWarning, stacklevel=2)
+        warnings.warn(msg + " (imported anyway: --allow-pieces)", MeshImportWarning, stacklevel=3)
     dens, dens_source = resolve_density(category, density, mass, float(mesh.volume))
+    checks = [m for m in (check_up(mesh, up_used, path), check_mass(dens * float(mesh.volume), size, dens_source, path))
+              if m]
+    for msg in checks:
+        warnings.warn(msg, MeshImportWarning, stacklevel=3)
     meta = {
         "object_id": oid, "category": category, "part_names": names, "density": dens,
         "density_source": dens_source, "mass_kg": dens * float(mesh.volume),
         "source": "imported", "source_path": str(path.resolve()), "units": units, "scale": float(scale),
         "up": up_used, "n_faces": int(len(mesh.faces)), "volume_m3": float(mesh.volume),
         "extents_m": [float(x) for x in mesh.extents], "pieces": ps, "repairs": notes,
+        "warnings": checks,  # up axis and mass sanity (check_up, check_mass)
     }
     write_library_object(root, oid, mesh, labels, meta)
-    return oid
+    objects.load_asset.cache_clear()  # this process must not go on judging with the replaced geometry
 
 
 def summary(meta: dict) -> str:
@@ -424,9 +578,27 @@ def summary(meta: dict) -> str:
     ])
 
 
+def _mjcf_main(argv: list[str]) -> int:
+    """A MuJoCo object XML goes to dataset_tools.import_mjcf (its own flags), when that module is there."""
+    import importlib
+
+    try:
+        mod = importlib.import_module("dataset_tools.import_mjcf")
+    except ModuleNotFoundError as e:
+        if e.name != "dataset_tools.import_mjcf":
+            raise
+        raise UsageError("path: MuJoCo XML import is not available in this installation (no "
+                         "dataset_tools.import_mjcf); export the object's meshes (OBJ/STL/GLB) and import those") from None
+    return mod.main(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(t.lower().endswith(".xml") for t in argv if not t.startswith("-")):  # a MuJoCo object XML
+        return _mjcf_main(argv)
     ap = Parser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("path", help="mesh file (OBJ/STL/GLB/GLTF/PLY/OFF) or folder with one file per part")
+    ap.add_argument("path", help="mesh file (OBJ/STL/GLB/GLTF/PLY/OFF) or folder with one file per part "
+                    "(a MuJoCo .xml goes to dataset_tools.import_mjcf)")
     ap.add_argument("--category", required=True, help="a category of mg_env.objects (its parts, density) or a new name")
     ap.add_argument("--parts", nargs="+", default=None, help="part names to import, in label order")
     ap.add_argument("--units", default="m", choices=sorted(UNITS), help="unit of the file's coordinates")
@@ -447,6 +619,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     from mg_env.objects.library import library_metas, library_root
 
+    root = Path(a.library) if a.library is not None else library_root()
+    before = set(library_metas(root)) if a.overwrite else set()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", MeshImportWarning)
         oid = import_mesh(a.path, a.category, a.parts, a.units, a.library, a.object_id, a.density,
@@ -457,8 +631,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"warning: {w.message}", file=sys.stderr)
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-    root = Path(a.library) if a.library is not None else library_root()
     print(summary(library_metas(root)[oid]))
+    if oid in before:
+        print(f"note: {oid} replaced; datasets built on its old geometry warn when loaded (GeometryWarning naming "
+              f"{oid}): their grasps were judged on the old mesh, re-judge them (python -m dataset_tools.rejudge) "
+              "or rebuild", file=sys.stderr)
     return 0
 
 

@@ -54,20 +54,20 @@ class FolderBusy(ValueError):
 
 
 @contextmanager
-def folder_lock(folder: Path, what: str):
-    """Hold FOLDER/.lock (fcntl, released by the OS even on kill -9) while a job writes the folder; a
-    second writer gets FolderBusy naming the holder, instead of records or shards written twice."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    f = open(folder / LOCK_FILE, "a+")
+def exclusive_lock(lock_path: Path, busy: str):
+    """Hold `lock_path` (fcntl, released by the OS even on kill -9) for the body; when another process
+    holds it, raise FolderBusy(busy.format(who=...)) at once, `who` naming the holder ("pid N since T").
+    The lock file is left in place: removing it would let a late opener lock a different file."""
+    lock_path = Path(lock_path)
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(lock_path, "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         f.seek(0)
         who = f.read().strip() or "another process"
         f.close()
-        raise FolderBusy(f"{folder} is being written by another {what} ({who}); wait for it to finish "
-                         "or choose another --out") from None
+        raise FolderBusy(busy.format(who=who)) from None
     try:
         f.truncate(0)
         f.write(f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
@@ -77,3 +77,23 @@ def folder_lock(folder: Path, what: str):
         f.truncate(0)
         fcntl.flock(f, fcntl.LOCK_UN)
         f.close()
+
+
+def folder_lock(folder: Path, what: str):
+    """Hold FOLDER/.lock while a job writes the folder (`exclusive_lock`); a second writer gets FolderBusy
+    naming the holder, instead of records or shards written twice."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    return exclusive_lock(folder / LOCK_FILE, f"{folder} is being written by another {what} ({{who}}); "
+                                              "wait for it to finish or choose another --out")
+
+
+def remove_stale_temp_files(folder: Path) -> list[Path]:
+    """Delete the `*.tmp` files `atomic_write_bytes` leaves in `folder` when its writer is killed between
+    creating and renaming one. Call it only while holding the folder's lock (no live writer then)."""
+    removed = []
+    for p in Path(folder).glob("*.tmp"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed

@@ -203,7 +203,7 @@ def test_kettle_body_hole_is_filled_and_shells_unioned(tmp_path):
     with pytest.warns(MeshImportWarning, match="4 shells overlap"):
         a = O.load_asset(import_mesh(d, category="kettle"))
     assert a.mesh.is_watertight and len(a.meta["pieces"]) == 1
-    assert any("filled a hole (16 edges" in n for n in a.meta["repairs"])
+    assert any("filled a hole of 16 edges" in n for n in a.meta["repairs"])
 
 
 def test_unrepairable_hole_says_where_and_what_to_do(tmp_path):
@@ -260,6 +260,11 @@ def test_nan_vertex_rejected_and_overlapping_cubes_not_double_counted(tmp_path):
     assert a.volume == pytest.approx(0.06 * 0.04 * 0.04, rel=1e-6)
 
 
+def _entries(lib: Path) -> list[str]:
+    """What the library folder holds besides the entries' locks (.locks/<id>.lock, kept: see exclusive_lock)."""
+    return sorted(p.name for p in lib.iterdir() if p.name != ".locks")
+
+
 def test_overwrite_is_atomic_and_cleans_up(tmp_path, monkeypatch):
     import mg_env.objects.library as L
 
@@ -283,14 +288,14 @@ def test_overwrite_is_atomic_and_cleans_up(tmp_path, monkeypatch):
     O.load_asset.cache_clear()
     lib = tmp_path / "library"
     assert len(O.load_asset(oid).mesh.faces) == n_small  # the old entry, whole
-    assert sorted(p.name for p in lib.iterdir()) == [oid]  # no temp folder left
+    assert _entries(lib) == [oid]  # no temp folder left
     # a kill -9 leaves a hidden folder: never listed, removed by the next import of that id
     shutil.copytree(lib / oid, lib / f".{oid}.abc123.tmp")
     assert O.list_objects().count(oid) == 1
     import_mesh(large, category="ball", overwrite=True)
     O.load_asset.cache_clear()
     assert len(O.load_asset(oid).mesh.faces) > n_small
-    assert sorted(p.name for p in lib.iterdir()) == [oid]
+    assert _entries(lib) == [oid]
 
 
 def test_id_that_sanitises_to_something_else_is_rejected(tmp_path, capsys):
@@ -301,3 +306,133 @@ def test_id_that_sanitises_to_something_else_is_rejected(tmp_path, capsys):
             import_mesh(path, category="mug", object_id=bad)
     assert run(main, [str(path), "--category", "mug", "--id", "..."]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+# --- issue 28: nothing lost under races, every repair said, sanity of up axis, size and mass ------
+import os  # noqa: E402
+import re  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import types  # noqa: E402
+
+from dataset_tools.import_mesh import (MAX_ID_CHARS, MAX_PLAUSIBLE_MASS_KG, STAND_TIP_DEG, entry_lock,  # noqa: E402
+                                       tip_angle)
+
+
+def test_every_filled_hole_is_reported_and_an_open_tube_is_closed(tmp_path):
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    box.update_faces(box.face_normals[:, 2] < 0.5)  # no top face: a 4-edge hole trimesh's fill_holes closes
+    box.export(tmp_path / "open_top.stl")
+    a = O.load_asset(import_mesh(tmp_path / "open_top.stl", category="carton"))
+    assert a.mesh.is_watertight and a.volume == pytest.approx(0.05 ** 3, rel=1e-6)
+    assert [n.split(",")[0] for n in a.meta["repairs"]] == ["filled a hole of 4 edges"]
+    tube = trimesh.creation.cylinder(radius=0.02, height=0.08, sections=24)
+    tube.update_faces(np.abs(tube.face_normals[:, 2]) < 0.5)  # both caps gone: two planar 24-edge holes
+    tube.export(tmp_path / "tube.stl")
+    t = O.load_asset(import_mesh(tmp_path / "tube.stl", category="can"))
+    assert t.mesh.is_watertight
+    assert t.volume == pytest.approx(0.5 * 24 * 0.02 ** 2 * np.sin(2 * np.pi / 24) * 0.08, rel=1e-6)
+    assert sum(n.startswith("filled a hole of 24 edges") for n in t.meta["repairs"]) == 2
+
+
+def test_an_over_long_id_and_wrong_units_say_what_is_allowed(tmp_path, capsys):
+    apple = tmp_path / "apple.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.025).export(apple)  # 5 cm, in metres
+    assert run(main, [str(apple), "--category", "fruit", "--id", "a" * 300]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--id is 300 characters long; an id has at most {MAX_ID_CHARS}" in err
+    with pytest.raises(ValueError, match=r"5e-05 m across after --units mm.*did you mean --units m, which makes it 5 cm"):
+        import_mesh(apple, category="fruit", units="mm")
+    a = O.load_asset(import_mesh(apple, category="fruit", units="mm", target_size=0.08))  # --target-size rescues it
+    assert a.extents.max() == pytest.approx(0.08, rel=1e-6) and a.mesh.is_watertight
+
+
+def _up_warnings(rec) -> list[str]:
+    return [str(w.message) for w in rec if "lie on its side" in str(w.message)]
+
+
+def test_an_object_lying_on_its_side_warns_naming_the_up_axis(tmp_path):
+    can = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=48)
+    can.export(tmp_path / "standing.stl")
+    can.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))  # its axis along x
+    can.export(tmp_path / "lying.stl")
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        import_mesh(tmp_path / "standing.stl", category="can")
+        assert not _up_warnings(rec)
+        oid = import_mesh(tmp_path / "lying.stl", category="can")
+    (msg,) = _up_warnings(rec)
+    assert re.search(r"with --up z the object seems to lie on its side.*with --up -?x it would stand", msg)
+    assert _meta(oid)["warnings"] == [msg]
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        a = O.load_asset(import_mesh(tmp_path / "lying.stl", category="can", up="x", object_id="can_up_x"))
+    assert not _up_warnings(rec) and a.extents[2] == pytest.approx(0.12, rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["beaker", "bottle"])
+def test_maniskills_z_up_glbs_warn_under_up_auto(name):
+    path = _site("mani_skill", f"assets/deformable_manipulation/{name}.glb")
+    with pytest.warns(MeshImportWarning, match=r"with --up y the object seems to lie on its side.*--up z"):
+        import_mesh(path, category=name, target_size=0.1)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        a = O.load_asset(import_mesh(path, category=name, target_size=0.1, up="z", object_id=f"{name}_z"))
+    assert not _up_warnings(rec) and tip_angle(a.mesh, np.array([0.0, 0.0, 1.0])) >= STAND_TIP_DEG  # it stands
+
+
+def test_an_implausible_mass_warns_with_the_bound(tmp_path):
+    with pytest.warns(MeshImportWarning, match=rf"mass 4.31 kg .* more than the {MAX_PLAUSIBLE_MASS_KG:g} kg"):
+        import_mesh(_site(*BOWL), category="bowl")
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        import_mesh(_site(*BOWL), category="bowl", mass=0.9, object_id="bowl_light")  # its real mass: no warning
+    assert not [w for w in rec if "kg an object held" in str(w.message)]
+
+
+def test_one_import_of_an_id_at_a_time(tmp_path, capsys):
+    mesh = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=4, radius=0.03).export(mesh)
+    lib = tmp_path / "library"
+    with entry_lock(lib, "ball_x"):  # another import of ball_x is under way
+        assert run(main, [str(mesh), "--category", "ball", "--id", "ball_x"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "ball_x is being imported by another process (pid" in err
+    assert not (lib / "ball_x").exists()
+    # two real processes: one imports, the other is told why not, in one line; one entry, no temp folder
+    cmd = [sys.executable, "-m", "dataset_tools.import_mesh", str(mesh), "--category", "ball", "--id", "ball_y",
+           "--density", "500"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = sorted((p.wait(timeout=300), p.stderr.read()) for p in procs)
+    assert [rc for rc, _ in results] == [0, 2], results
+    lost = results[1][1].strip().splitlines()[-1]
+    assert "being imported by another process" in lost or "already exists" in lost, lost
+    assert _entries(lib) == ["ball_y"] and O.load_asset("ball_y").mesh.is_watertight
+
+
+def test_stale_temp_cleanup_spares_a_live_importers_folder(tmp_path):
+    mesh = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=2, radius=0.03).export(mesh)
+    lib = tmp_path / "library"
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (lib / f".ball_z.{live.pid}.abc.tmp").mkdir(parents=True)  # a live process's half-written entry
+        (lib / ".ball_z.999999999.def.tmp").mkdir()  # a killed one's (no such pid)
+        import_mesh(mesh, category="ball", object_id="ball_z")
+        assert _entries(lib) == [f".ball_z.{live.pid}.abc.tmp", "ball_z"]
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_mujoco_xml_goes_to_import_mjcf(tmp_path, monkeypatch, capsys):
+    xml = str(tmp_path / "obj.xml")
+    seen = []
+    fake = types.ModuleType("dataset_tools.import_mjcf")
+    fake.main = lambda argv: seen.append(argv) or 0
+    monkeypatch.setitem(sys.modules, "dataset_tools.import_mjcf", fake)
+    assert main([xml, "--id", "thing"]) == 0 and seen == [[xml, "--id", "thing"]]
+    monkeypatch.setitem(sys.modules, "dataset_tools.import_mjcf", None)  # not installed
+    assert run(main, [xml]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "MuJoCo XML import is not available" in err
