@@ -288,7 +288,7 @@ def check_request(hands: list[str], objects: list[str], k: int, seed: int) -> No
     bad = [h for h in hands if h not in HANDS]
     if bad:
         raise BuildError(f"unknown hand(s) {bad}; known: {', '.join(HANDS)}")
-    known = set(list_objects())
+    known = set(list_objects(source="all"))  # the real set too, when named
     bad = [o for o in objects if o not in known]
     if bad:
         raise BuildError(f"unknown object(s) {bad[:5]}{' ...' if len(bad) > 5 else ''}; see "

@@ -103,7 +103,7 @@ class MultiGraspEnv(gym.Env):
         self.objects = list(objects) if objects is not None else list_objects(split=split, category=category)
         if not self.objects:
             raise ValueError(f"no objects for split={split!r}, category={category!r}")
-        known = set(list_objects())
+        known = set(list_objects(source="all"))  # the real set too, when named
         unknown = [o for o in self.objects if o not in known]
         if unknown:
             raise ValueError(f"unknown object(s) {unknown}; see mg_env.objects.list_objects()")

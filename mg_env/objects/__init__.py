@@ -5,7 +5,9 @@ Three sources, all with the same `Asset` treatment:
 * procedural categories (categories.py): `<category>_<NNN>`, e.g. `mug_003`;
 primitives and procedural objects load their pinned mesh and collision model (pinned.py, shipped in
 assets/geometry), so that every machine judges the same geometry;
-* the user library (library.py): meshes imported with `python -m dataset_tools.import_mesh`.
+* the user library (library.py): meshes imported with `python -m dataset_tools.import_mesh`;
+* the real set (real.py): household objects of the LIBERO-PRO asset packages, `real_<name>`, derived on
+  first use from the installed package; listed with `list_objects(source="real")` or `source="all"`.
 
 Importing this package builds no mesh; `list_objects()` only formats ids and reads the small
 meta.json files of the user library.
@@ -22,6 +24,9 @@ from .primitives import PRIMITIVES, primitive_asset
 
 HULLS_FILE = "hulls.npz"  # an imported object's collision model, in its library entry
 SPLITS = ("train", "val", "test")
+# list_objects(source=...): None keeps what list_objects() has always listed (primitives, procedural, the user
+# library); "real" (real.py) is listed only when asked for, so that no default draw needs its package.
+SOURCES = ("procedural", "imported", "real", "all")
 SPLIT_FRACTIONS = (0.8, 0.1, 0.1)
 
 
@@ -61,33 +66,50 @@ def split_of(object_id: str) -> str:
     id; imported objects: by hash of the id alone (stable whatever else is imported); primitives: train."""
     if object_id in PRIMITIVES:
         return "train"
+    from .real import real_splits
+
+    if object_id in real_splits():
+        return real_splits()[object_id]
     cats, splits = _procedural()
     if object_id in splits:
         return splits[object_id]
     return _hash_split(object_id)
 
 
-def _all_categories() -> dict[str, str]:
-    out = {oid: oid.split("_")[0] for oid in PRIMITIVES}
-    out.update(_procedural()[0])
-    for oid, meta in _library().items():
-        out.setdefault(oid, meta.get("category", "unknown"))
+def _all_categories(source: str | None = None) -> dict[str, str]:
+    """{id: category} of a source (SOURCES; None: primitives, procedural and the user library)."""
+    if source is not None and source not in SOURCES:
+        raise ValueError(f"source must be one of {SOURCES} or None, got {source!r}")
+    out = {}
+    if source in (None, "procedural", "all"):
+        out.update({oid: oid.split("_")[0] for oid in PRIMITIVES})
+        out.update(_procedural()[0])
+    if source in ("real", "all"):
+        from .real import real_categories
+
+        out.update(real_categories())
+    if source in (None, "imported", "all"):
+        for oid, meta in _library().items():
+            out.setdefault(oid, meta.get("category", "unknown"))
     return out
 
 
-def list_objects(split: str | None = None, category: str | None = None) -> list[str]:
-    """All object ids (primitives + procedural + user library), optionally filtered by split and category."""
+def list_objects(split: str | None = None, category: str | None = None, source: str | None = None) -> list[str]:
+    """Object ids, optionally filtered by split and category. `source`: "procedural" (primitives and
+    procedural categories), "imported" (the user library), "real" (real.py), "all"; None (default): all
+    but the real set, as before it existed."""
     if split is not None and split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    ids = _all_categories()
+    ids = _all_categories(source)
     return sorted(oid for oid, cat in ids.items()
                   if (category is None or cat == category) and (split is None or split_of(oid) == split))
 
 
-def list_categories() -> list[str]:
-    """Categories of procedural and imported objects (primitives excluded)."""
-    cats = set(CATEGORIES)
-    cats.update(m.get("category", "unknown") for m in _library().values())
+def list_categories(source: str | None = None) -> list[str]:
+    """Categories of a source's objects (primitives excluded; None: procedural and imported, as list_objects)."""
+    cats = {c for oid, c in _all_categories(source).items() if oid not in PRIMITIVES}
+    if source in (None, "procedural", "all"):
+        cats.update(CATEGORIES)
     return sorted(cats)
 
 
@@ -180,6 +202,10 @@ def load_asset(object_id: str) -> Asset:
         meta = {"source": "procedural", "params": sample_params(cat, index), "material": cat.material,
                 "split": split_of(object_id)}
         return _pinned(object_id, cat_name, list(cat.parts), cat.density, meta) or generated_asset(object_id)
+    from .real import BY_ID, load_real
+
+    if object_id in BY_ID:
+        return load_real(object_id)
     lib = _library()
     if object_id in lib:
         from .library import read_library_object
