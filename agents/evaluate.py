@@ -16,7 +16,7 @@ protocol). Metrics (mg_env.metrics, computed on the grasp as placed):
 - s / grasp: CPU time of this process inside `agent.act` (time.process_time, because wall time on
   a shared machine measures the neighbours).
 Output folder: records.jsonl (one line per sample, appended atomically; a rerun skips the samples
-already there), run.json (the configuration; a rerun with another one is refused), summary.json /
+already there, and judges again those whose line a kill tore), run.json (the configuration; a rerun with another one is refused), summary.json /
 summary.csv (means with 95% intervals: Wilson for Suc., bootstrap otherwise), table.md, bars.png.
 Deterministic for a seed: the agent is re-seeded per sample from (seed, sample id).
 """
@@ -107,21 +107,33 @@ def score(sample: Sample, grasp: Grasp, info: dict) -> dict:
 
 
 # --- records file ------------------------------------------------------------------------------------
-def read_records(path: Path) -> list[dict]:
-    """Records of a (possibly interrupted) run; a torn last line is cut off so appends stay valid."""
+def read_records(path: Path, repair: bool = False) -> list[dict]:
+    """Records of a (possibly interrupted) run. A torn line (a write cut by a kill: the last line without
+    its newline, or anywhere, with the next record appended onto it) is not a record: it is dropped, and
+    its sample is judged again. `repair` (a run, holding the folder's lock) also rewrites the file
+    without such lines, atomically, so that appends stay valid."""
     if not path.exists():
         return []
     data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        data = data[: data.rfind(b"\n") + 1]
-        with open(path, "r+b") as f:
-            f.truncate(len(data))
-    return [json.loads(line) for line in data.decode().splitlines() if line.strip()]
+    good, records = [], []
+    for line in data.splitlines(keepends=True):
+        try:
+            rec = json.loads(line) if line.endswith(b"\n") and line.strip() else None
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            rec = None
+        if isinstance(rec, dict) and "id" in rec:
+            good.append(line)
+            records.append(rec)
+    if repair and sum(map(len, good)) != len(data):
+        from mg_env.cache import atomic_write_bytes
+
+        atomic_write_bytes(path, b"".join(good))
+    return records
 
 
 def append_record(path: Path, record: dict) -> None:
     """One write() of one whole line with O_APPEND, then fsync: a crash leaves whole lines only
-    (or one torn last line, which read_records removes)."""
+    (or one torn line, which read_records drops)."""
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         os.write(fd, (json.dumps(record, sort_keys=True) + "\n").encode())
@@ -240,7 +252,7 @@ def evaluate(agent: Agent, samples: list[Sample], out: str | Path, seed: int = 0
     check_run_config(out, {"agent": name, "seed": seed, "protocol": protocol or "env default", **(config or {}),
                            **({"engine": engine} if engine != "physx" else {}), **({"robust": robust} if robust else {})})
     path = out / "records.jsonl"
-    done = {r["id"] for r in read_records(path)}
+    done = {r["id"] for r in read_records(path, repair=True)}
     todo = [s for s in samples if s.id not in done]
     groups: dict[tuple[str, str], list[Sample]] = {}
     for s in todo:

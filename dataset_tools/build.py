@@ -19,7 +19,10 @@ A user can trust the folder: one build at a time holds DIR/.lock (fcntl; a secon
 refused); DIR must be empty, new, or a dataset of this tool (its build.json); the build parameters
 are stored in build.json and every shard's .json, and a rerun with other parameters (seed, grasps
 per object, hands, objects, budgets) is refused unless --force, which rebuilds the shards that do
-not match. User errors (bad numbers, unknown hand or object, --out a file) print one line.
+not match. A rerun removes the temp files a killed build left, and rebuilds every finished shard that
+cannot be used (rows unreadable, not the shard's own, not numbering its n_kept, a grasp id twice; another
+build's seed or parameters); the merge checks every shard again before it removes the old manifest.
+User errors (bad numbers, unknown hand or object, --out a file) print one line.
 """
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_env.cache import LOCK_FILE, folder_lock
+from mg_env.cache import LOCK_FILE, folder_lock, remove_stale_temp_files
 from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 
 from .card import empty_shard_reason
@@ -74,6 +77,22 @@ def shard_rows(out: str | Path, object_id: str, hand: str) -> list[dict]:
         raise ValueError(f"{shard_name(object_id, hand)}: grasps.parquet holds {len(rows)} of its rows, its .json "
                          f"says {want}: rebuild the shard (delete {path.with_suffix('.json').name})")
     return [dict(r) for r in rows]
+
+
+def check_shard(object_id: str, hand: str, stats: dict, rows: list[dict]) -> None:
+    """A shard's rows must be its own and agree with its .json: as many as n_kept, every row of this
+    object and hand, no grasp id twice. Else ValueError naming the shard (a parquet copied over from
+    another shard, an edited .json): such a shard would put duplicate or miscounted grasps in the card."""
+    name = shard_name(object_id, hand)
+    if stats.get("n_kept") != len(rows):
+        raise ValueError(f"{name}: its .json says n_kept={stats.get('n_kept')} but its rows number {len(rows)}")
+    foreign = sorted({f"{r['object_id']}__{r['hand']}" for r in rows} - {name})
+    if foreign:
+        raise ValueError(f"{name}: holds rows of another shard ({', '.join(foreign[:3])})")
+    ids = [r["grasp_id"] for r in rows]
+    if len(set(ids)) < len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise ValueError(f"{name}: grasp id(s) {dup[:3]} appear more than once")
 
 
 @functools.lru_cache(maxsize=2)
@@ -210,10 +229,15 @@ def finalize(out: Path, objects: list[str], hands: list[str], seed: int, rewrite
     from mg_env.datasets import MANIFEST, grasp_bounds, object_geometry, write_manifest, write_parquet
 
     rows, shard_stats = [], []
-    for o in objects:  # read everything first: a shard that cannot be read leaves the old dataset loadable
+    for o in objects:  # read and check everything first: a bad shard leaves the old dataset loadable
         for h in hands:
-            rows += shard_rows(out, o, h)
-            shard_stats.append(json.loads(shard_path(out, o, h, ".json").read_text()))
+            stats_oh, rows_oh = json.loads(shard_path(out, o, h, ".json").read_text()), shard_rows(out, o, h)
+            check_shard(o, h, stats_oh, rows_oh)
+            rows += rows_oh
+            shard_stats.append(stats_oh)
+    ids = [r["grasp_id"] for r in rows]
+    if len(set(ids)) < len(ids):  # check_shard holds each shard to its own ids; this is the whole dataset's
+        raise ValueError(f"{out}: grasp id(s) {sorted({i for i in ids if ids.count(i) > 1})[:3]} appear in two shards")
     (out / MANIFEST).unlink(missing_ok=True)  # from here until the new one, the folder is unfinished
     parts = {o: list(load_asset(o).part_names) for o in objects}
     convs = make_conversations(rows, parts, seed=seed, rewrite=rewrite)
@@ -350,7 +374,8 @@ def _mismatches(out: Path, request: dict) -> tuple[list[str], list[Path]]:
 
 def _unusable_shards(out: Path, request: dict) -> dict[str, str]:
     """{shard name: why} for finished shards the dataset must not be made from: rows that cannot be
-    read or do not number the shard's n_kept, or parameters / seed of another build (a foreign shard)."""
+    read or fail `check_shard` (miscounted, another shard's, duplicate ids), or parameters / seed of
+    another build (a foreign shard)."""
     bad = {}
     for o in request["objects"]:
         for h in request["hands"]:
@@ -361,7 +386,7 @@ def _unusable_shards(out: Path, request: dict) -> dict[str, str]:
                                                          request["params"]):
                     bad[name] = f"{name}: built with other parameters or seed"
                     continue
-                shard_rows(out, o, h)
+                check_shard(o, h, s, shard_rows(out, o, h))
             except Exception as e:  # a torn or flipped file: pyarrow / json raise many kinds
                 bad[name] = f"{name}: {type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''}"
     return bad
@@ -411,6 +436,8 @@ def build(hands, objects, k, out, seed=0, workers=1, use_ray=False, max_shards=N
         for path in stale:  # --force: the .json is the finished marker; without it the shard is redone
             path.unlink()
         (out / "shards").mkdir(parents=True, exist_ok=True)
+        for folder in (out, out / "shards"):  # temp files of a killed build (we hold the lock: none is live)
+            remove_stale_temp_files(folder)
         atomic_write_json(out / BUILD_FILE, request)
         if not _run(hands, objects, k, out, seed, workers, use_ray, max_shards, params, progress, tqdm):
             return None

@@ -1,23 +1,26 @@
 """Merge the finished shards of several dataset folders into one dataset.
 
-    python -m dataset_tools.merge SRC [SRC ...] --out DST
+    python -m dataset_tools.merge SRC [SRC ...] --out DST [--hands allegro shadow panda]
 
 For datasets built in pieces (other machines, other budgets, a re-judged older build): every
 object whose shards are finished for all hands in some source is taken (the first source that has
 it wins), the shards are copied to DST/shards with their own stats (each keeps the parameters it
 was built with), and DST is finalised like a build: conversations, bounds, stats, card, manifest.
 The merge does not re-judge: merge only folders judged by the same test (`dataset_tools.rejudge`).
+--hands: the hands DST holds (an object is taken when its shards of these hands are finished). DST is
+new, empty or a dataset of these tools, and held locked (DST/.lock) for the merge; every shard taken
+is checked (`build.check_shard`: its own rows, as many as its n_kept) before it is copied.
 """
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
+from mg_env.cache import atomic_write_bytes, folder_lock, remove_stale_temp_files
 from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 from mg_env.datasets import write_parquet
 
-from .build import BUILD_FILE, _check_out, finalize, shard_name, shard_path, shard_rows
+from .build import BUILD_FILE, _check_out, _unique, check_shard, finalize, shard_name, shard_path, shard_rows
 
 HANDS = ("allegro", "shadow", "panda")
 
@@ -33,16 +36,21 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
 
     out = Path(out)
     (out / "shards").mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(out / "shards")  # of a killed merge (the caller holds DST's lock)
     taken: dict[str, str] = {}
     for src in map(Path, sources):
         for o in complete_objects(src, hands):
             if o in taken:
                 continue
             for h in hands:  # the rows first (atomically), the .json last: it marks the shard finished
-                write_parquet(shard_path(out, o, h, ".parquet"), shard_rows(src, o, h))
-                name = shard_name(o, h) + ".json"
-                shutil.copyfile(src / "shards" / name, out / "shards" / (name + ".tmp"))
-                (out / "shards" / (name + ".tmp")).replace(out / "shards" / name)
+                raw = shard_path(src, o, h, ".json").read_bytes()
+                rows = shard_rows(src, o, h)
+                try:
+                    check_shard(o, h, json.loads(raw), rows)
+                except ValueError as e:
+                    raise ValueError(f"merge: source {src}: {e}") from None
+                write_parquet(shard_path(out, o, h, ".parquet"), rows)
+                atomic_write_bytes(shard_path(out, o, h, ".json"), raw)
             taken[o] = str(src)
     if not taken:
         raise ValueError(f"merge: no object is finished for all hands {list(hands)} in the sources")
@@ -59,13 +67,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="dataset folders with finished shards (the first that has an object wins)")
     ap.add_argument("--out", required=True, help="the merged dataset's folder: new, empty, or a dataset of this tool")
     ap.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the conversations")
+    ap.add_argument("--hands", nargs="+", default=list(HANDS), help="hands of the merged dataset")
     a = ap.parse_args(argv)
+    from mg_env.hands import HANDS as KNOWN
+
+    hands = _unique(a.hands, "hands")
+    bad = [h for h in hands if h not in KNOWN]  # one line now, not "no object is finished" later
+    if bad:
+        raise UsageError(f"--hands: unknown hand(s) {bad}; known: {', '.join(KNOWN)}")
     for src in a.sources:
         if not (Path(src) / "shards").is_dir():
             raise UsageError(f"sources: {src} is not a dataset folder (no shards/)")
     _check_out(Path(a.out))
     make_folder(a.out)
-    stats = merge(a.sources, a.out, seed=a.seed)
+    with folder_lock(Path(a.out), "merge"):
+        stats = merge(a.sources, a.out, hands=hands, seed=a.seed)
     print(json.dumps(stats["per_hand"], indent=1))
     return 0
 

@@ -14,7 +14,8 @@ Layout of a dataset folder:
   file above and the geometry digest of every object (`Asset.geometry`: the mesh and collision
   model its grasps were judged with). `load_dataset` checks it, so a build killed during the final
   merge (or a file edited since) is refused instead of loading as a smaller dataset, and it warns,
-  naming the objects, when this machine's geometry is not the one the labels were made with.
+  naming the objects, when this machine's geometry is not the one the labels were made with. It also
+  refuses grasp ids that appear twice and per-hand counts of stats.json that disagree with the rows.
 """
 from __future__ import annotations
 
@@ -289,6 +290,22 @@ def regenerate_conversations(root: Path, manifest: dict) -> None:
                        "".join(json.dumps(c, sort_keys=True) + "\n" for c in convs).encode())
 
 
+def check_consistency(root: Path, grasps: list[GraspRecord], stats: dict) -> None:
+    """What the checksums cannot see, because a build wrote it so: a grasp id twice (a shard merged
+    twice) and per-hand counts of stats.json, hence of the card, that disagree with the rows. ValueError."""
+    ids = [g.grasp_id for g in grasps]
+    if len(set(ids)) < len(ids):
+        seen: set[str] = set()
+        dup = sorted({i for i in ids if i in seen or seen.add(i)})
+        raise ValueError(f"{root}: grasp id(s) {dup[:3]} appear more than once in grasps.parquet ({len(dup)} in all): "
+                         "a shard's rows taken twice; rebuild the dataset")
+    for hand, blk in (stats.get("per_hand") or {}).items():
+        n = sum(g.hand == hand for g in grasps)
+        if isinstance(blk, dict) and "grasps" in blk and blk["grasps"] != n:
+            raise ValueError(f"{root}: stats.json (and the card) count {blk['grasps']} {hand} grasps, grasps.parquet "
+                             f"holds {n}: a shard's n_kept disagrees with its rows; rebuild the dataset")
+
+
 def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspDataset:
     """A finished dataset, verified against its manifest (counts and checksums); `root` is a folder or
     the name of a shipped dataset ("multigraspset_v1": `resolve_dataset`). A dataset shipped without
@@ -327,6 +344,7 @@ def load_dataset(root: str | Path, require_agreement: bool = False) -> GraspData
         if want.get(k) != n:
             raise ValueError(f"{root}: {n} {k} on disk, but the {'manifest' if manifest else 'stats.json'} says "
                              f"{want.get(k)}: an incomplete or mixed dataset")
+    check_consistency(root, grasps, stats)
     if require_agreement:
         if any(g.cross_check is None for g in grasps):
             raise ValueError(f"{root}: require_agreement=True, but the dataset was built without a second judge "
