@@ -132,7 +132,7 @@ def run_shard(object_id: str, hand: str, k: int, seed: int, out: str, params: di
     rng = np.random.default_rng(shard_seed(seed, object_id, hand))
     t0 = time.perf_counter()
     asset = load_asset(object_id)
-    filt = PhysicsFilter(hand, object_id)
+    filt = PhysicsFilter(hand, object_id, robust_k=int(p.get("robust", 0)))  # 0: the single trial
     from .synth.generate import generate
 
     # the generator and its hints come from the hand's HandSpec (synth/generate.py); CUDA when present
@@ -177,6 +177,7 @@ def grasp_row(asset, hand: str, j: int, g, info: dict, energy: float | None) -> 
         "fingers_in_contact": list(info["fingers_in_contact"]), "contact_parts": ann["contact_parts"],
         "contact_fingers": ann["contact_fingers"], "contacts": ann["contacts"],
         "contact_text_detailed": ann["contact_text_detailed"], "contact_text_general": ann["contact_text_general"],
+        "robustness": info.get("robustness"),  # with --robust K: the held fraction of the K perturbed trials
     }
 
 
@@ -547,6 +548,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--llm-rewrite", default=None, help="module:function rewriting human turns (off by default)")
     ap.add_argument("--cross-check", choices=["mujoco"], default=None,
                     help="re-judge every kept grasp in this second engine and store its verdict (slower)")
+    ap.add_argument("--robust", type=int_at_least(0), default=0,
+                    help="keep a grasp only if it also holds in all K perturbed trials (mg_env.robust; 0: one trial)")
     ap.add_argument("--force", action="store_true",
                     help="rebuild the shards of an existing dataset that were built with other parameters")
     a = ap.parse_args(argv)
@@ -565,7 +568,8 @@ def main(argv: list[str] | None = None) -> int:
                   max_shards=a.max_shards,
                   params={"batch": a.batch, "steps": a.steps, "panda_candidates_factor": a.panda_candidates_factor,
                           "max_tests_factor": a.max_tests_factor,
-                          **({"cross_check": a.cross_check} if a.cross_check else {})},
+                          **({"cross_check": a.cross_check} if a.cross_check else {}),
+                          **({"robust": a.robust} if a.robust else {})},
                   rewrite=_load_hook(a.llm_rewrite), reannotate_shards=a.reannotate, force=a.force)
     if stats:
         print(json.dumps(stats["per_hand"], indent=1))

@@ -80,8 +80,7 @@ def rejudge_shard(src: str, dst: str, object_id: str, hand: str, robust_k: int =
             single = ok or "robustness" in info
             engines.append((single, cc["cross_check_success"], "" if single else str(info["failure"])))
         if ok:
-            kept.append({**grasp_row(asset, hand, len(kept), g, info, r.get("energy")),
-                         "robustness": info.get("robustness", 1.0), **cc})
+            kept.append({**grasp_row(asset, hand, len(kept), g, info, r.get("energy")), **cc})
         else:
             failures[failure_kind(info["failure"])] += 1
     filt.close()

@@ -215,3 +215,15 @@ def test_a_worker_that_dies_does_not_stop_the_build(tmp_path, capsys):
     assert (tmp_path / "died_once").exists()  # a worker did die
     assert sorted(s["object_id"] for s in finished) == ["cube_4cm", "cube_6cm", "sphere_6cm"]
     assert "restarting the pool" in capsys.readouterr().err
+
+
+def test_build_with_a_margin_keeps_only_robust_grasps(tmp_path):
+    """--robust K: every kept grasp also held in all K perturbed trials, and says so in its row; the
+    shard's own filter counted each perturbed failure as a rejection."""
+    out = tmp_path / "ds"
+    assert B.main(TINY + ["--robust", "2", "--out", str(out)]) == 0
+    rows = read_rows(out / "grasps.parquet")
+    assert rows and all(r["robustness"] == 1.0 for r in rows)
+    stats = json.loads((out / "shards" / "cube_4cm__panda.json").read_text())
+    assert stats["params"]["robust"] == 2 and stats["n_kept"] == len(rows) <= stats["n_success"]
+    assert load_dataset(out).grasps[0].robustness == 1.0
