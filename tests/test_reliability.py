@@ -72,7 +72,9 @@ def test_a_killed_builds_workers_die_with_it(tmp_path):
     time.sleep(2.0)  # the workers are importing / synthesising
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
-    deadline = time.time() + 10
+    # a worker still starting up (a loaded machine: 13 s at load 11 on 2 cores) dies at its pool initializer;
+    # without _die_with_parent one computes its shard for minutes (default budgets)
+    deadline = time.time() + 40
     alive = workers
     while alive and time.time() < deadline:
         time.sleep(0.2)
