@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_env.cache import LOCK_FILE, folder_lock
+from mg_env.cache import LOCK_FILE, folder_lock, remove_stale_temp_files
 from mg_env.cli import Parser, UsageError, about, int_at_least, machine, make_folder, run
 from mg_env.datasets.conversations import main_part
 from mg_env.datasets import load_dataset, resolve_dataset
@@ -382,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
               "dataset_sha256": (ds.manifest.get("files", {}).get("grasps.parquet") or {}).get("sha256"),
               "objects": a.objects, "checkpoint": a.checkpoint, "agent_args": kwargs, "agent_name": a.agent}
     with folder_lock(Path(a.out), "agents.evaluate run"):  # two runs into one folder would record samples twice
+        remove_stale_temp_files(Path(a.out))  # of a killed run's atomic writes (no live writer: we hold the lock)
         summary = evaluate(agent, samples, a.out, a.seed, a.protocol, a.name, config, progress=not a.no_progress,
                            num_envs=a.num_envs, engine=a.engine, robust=a.robust)
     print((Path(a.out) / "table.md").read_text())

@@ -206,11 +206,12 @@ def test_a_torn_first_record_is_dropped_and_judged_again(tmp_path, capsys):
         lines = path.read_bytes().splitlines(keepends=True)
         want = sorted(json.loads(x)["id"] for x in lines)
         path.write_bytes(lines[0][: len(lines[0]) // 2] + b"".join(lines[1:]))  # torn, the next appended onto it
+        (out / "summary.json.k1ll.tmp").write_text("{")  # and a temp file of a killed atomic write
         assert len(E.read_records(path)) == len(lines) - 2  # the torn line and the one joined to it
         assert E.main(argv) == 0
     got = [json.loads(x) for x in path.read_bytes().splitlines()]  # every line is JSON again
     assert sorted(r["id"] for r in got) == want
-    assert json.loads((out / "summary.json").read_text())["n"] == len(want)
+    assert json.loads((out / "summary.json").read_text())["n"] == len(want) and not list(out.glob("*.tmp"))
 
 
 @pytest.mark.usefixtures("isolated_library")
