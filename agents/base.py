@@ -43,6 +43,7 @@ BUILTIN_MODULES: dict[str, str] = {
     "reference": ".oracle",
     "graspllm": ".graspllm.agent",
     "refined": ".refiner.agent",
+    "fitted": ".fitted",
 }
 
 

@@ -1,0 +1,96 @@
+"""`fitted`: any agent's proposals fitted on the observed cloud, then ranked (GraspTTA-style test-time
+adaptation; with the cvae as base this is the paper's GraspTTA row).
+
+    agent = make_agent("fitted", base="retrieval", base_args={"dataset": "multigraspset_v1"}, n_candidates=8)
+
+The base proposes `n_candidates` grasps where it can (`candidates`): an agent with a `propose(obs, n)`
+method is asked for n; retrieval transfers its n nearest distinct training grasps; the cvae decodes n
+latent samples; any other agent gives its one `act`. Each proposal is fitted on the observation's
+`points` / `normals` (agents.fitting.fit_grasps: the cloud only, never the mesh or the physics; a fit
+that raises a proposal's cloud penetration is discarded) and the grasp of lowest `fit_cost` on the
+cloud is returned (the base's order breaks ties).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mg_env.grasp import Grasp
+
+from .base import Agent, make_agent, register_agent
+from .fitting import back_off, fit_cost, fit_grasps
+
+N_CANDIDATES = 8  # proposals fitted per grasp: retrieval's 8 nearest transfers span a few train objects and
+#                   instructions; the fit of 8 is one batch (~0.5-1 s on 2 CPU cores, docs/agents.md)
+
+
+def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
+    """Up to n proposals of `base` for `obs`, its preferred first (module docstring)."""
+    from .cvae import CVAEAgent
+    from .retrieval import RetrievalAgent
+
+    if hasattr(base, "propose"):
+        return list(base.propose(obs, n))
+    if isinstance(base, RetrievalAgent):
+        return [base.transfer(i, obs) for i in base.neighbours(obs, n)]
+    if isinstance(base, CVAEAgent):
+        pts = np.asarray(obs["points"])
+        decoded = base.decode_batch([obs] * n)
+        return [back_off(g, pts) for g in decoded] if base.backoff else decoded
+    return [base.act(obs)]
+
+
+def rank(grasps: list[Grasp], points: np.ndarray) -> tuple[Grasp, list[float]]:
+    """The grasp of lowest fit_cost on the cloud (the first of equals) and every grasp's cost."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(np.asarray(points, np.float64))
+    costs = [fit_cost(g, points, tree) for g in grasps]
+    return grasps[int(np.argmin(costs))], costs
+
+
+@register_agent("fitted")
+class Fitted(Agent):
+    """A base agent's proposals fitted on the observed cloud and ranked. Options: base (agent name),
+    base_args (its options, a dict), base_checkpoint (its folder), n_candidates (8, >= 1: proposals
+    fitted per grasp, where the base can give several)."""
+
+    def __init__(self, base: Agent | str = "retrieval", base_args: dict | None = None,
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES):
+        if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
+            raise ValueError(f"fitted agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
+        if base_args is not None and not isinstance(base_args, dict):
+            raise ValueError(f"fitted agent: base_args must be a dict of the base's options, got {base_args!r}")
+        if isinstance(base, str):
+            base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
+        self.base, self.n_candidates = base, int(n_candidates)
+        self.hands = base.hands
+        self.name = f"{base.name}+fit"
+        self.counts = {"grasps": 0, "candidates": 0, "kept_proposal": 0}
+        self.t_fit = 0.0
+        self.seed(0)
+
+    def seed(self, seed: int) -> None:
+        super().seed(seed)
+        self.base.seed(seed)
+
+    def supports(self, hand: str) -> bool:
+        return self.base.supports(hand)
+
+    def act(self, obs: dict) -> Grasp:
+        pts, nrm = np.asarray(obs["points"]), np.asarray(obs["normals"])
+        props = candidates(self.base, obs, self.n_candidates)
+        t0 = time.process_time()
+        fitted = fit_grasps(props, pts, nrm)
+        best, _ = rank(fitted, pts)
+        self.t_fit += time.process_time() - t0
+        self.counts["grasps"] += 1
+        self.counts["candidates"] += len(props)
+        self.counts["kept_proposal"] += sum(f is p for f, p in zip(fitted, props))
+        return best
+
+    def stats(self) -> dict:
+        n = max(1, self.counts["grasps"])
+        return {**self.counts, "fit_cpu_s_per_grasp": self.t_fit / n, **{f"base_{k}": v for k, v in self.base.stats().items()}}
+
