@@ -11,8 +11,9 @@ Sub-packages are found, not listed, so a new folder with an __init__.py is shipp
 from setuptools import find_packages, setup
 
 DATA = {"mg_env.assets": "assets", "mg_env._datasets": "datasets"}  # installed name -> checkout folder (data only)
-# conversations.jsonl of v1 is regenerated on first load (not in git); lock files are a build's own
-EXCLUDE = {"mg_env._datasets": ["*/conversations.jsonl", "*/.lock"]}
+# conversations.jsonl of v1 is regenerated on first load (not in git); lock files are a build's own;
+# assets/real/ holds the real objects derived in a checkout (upstream meshes: not ours to redistribute)
+EXCLUDE = {"mg_env._datasets": ["*/conversations.jsonl", "*/.lock"], "mg_env.assets": ["real/*"]}
 
 packages = find_packages(include=["mg_env", "mg_env.*", "agents", "agents.*", "dataset_tools", "dataset_tools.*"])
 setup(packages=packages + list(DATA), package_dir=dict(DATA),

@@ -72,8 +72,11 @@ def write_parquet(path: Path, rows: list[dict]) -> None:
 
 
 def read_rows(path: Path) -> list[dict]:
+    """The rows of a grasps parquet, with every column of GRASP_SCHEMA (None where an older file lacks one)."""
     rows = pq.read_table(path).to_pylist()
     for r in rows:
+        for f in GRASP_SCHEMA.names:
+            r.setdefault(f, None)
         for k in ("contact_fingers", "contacts"):
             r[k] = json.loads(r[k]) if r[k] else {}
     return rows
@@ -188,7 +191,7 @@ def check_geometry(root: Path, manifest: dict) -> list[str]:
         return list(objects)
     from mg_env.objects import list_objects
 
-    known = set(list_objects())
+    known = set(list_objects(source="all"))  # by id, whatever the source (the real set too)
     here = object_geometry([o for o in recorded if o in known])
     differ = sorted(o for o, g in recorded.items() if here.get(o) != g)
     if differ:

@@ -6,8 +6,9 @@ Three sources, all with the same `Asset` treatment:
 primitives and procedural objects load their pinned mesh and collision model (pinned.py, shipped in
 assets/geometry), so that every machine judges the same geometry;
 * the user library (library.py): meshes imported with `python -m dataset_tools.import_mesh`;
-* the real set (real.py): household objects of the LIBERO-PRO asset packages, `real_<name>`, derived on
-  first use from the installed package; listed with `list_objects(source="real")` or `source="all"`.
+* the real set (real.py): household objects of the LIBERO-PRO asset packages, `real_<name>`, read from
+  `real_dir()` where `python -m dataset_tools.real_objects` (scripts/setup.sh) derived them from the installed
+  packages; listed with `list_objects(source="real")` or `source="all"`.
 
 Importing this package builds no mesh; `list_objects()` only formats ids and reads the small
 meta.json files of the user library.
