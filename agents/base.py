@@ -30,6 +30,7 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 DEFAULT_CHECKPOINTS: dict[str, str] = {
     "graspllm": "graspllm_cpu_mix_v1",  # Multi-GraspLLM, CPU recipe on v1 (does not beat retrieval)
     "cvae": "cvae_v0h",                 # the CVAE baseline trained on v0h
+    "diffusion": "diffusion_v1",        # the diffusion baseline (SceneDiffuser-style) trained on v1
     "refined": "refiner_v3",            # the PPO refiner for a v0h-retrieval base (+11.9 points there)
 }
 # Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
@@ -38,6 +39,7 @@ BUILTIN_MODULES: dict[str, str] = {
     "retrieval": ".retrieval",
     "synthesis": ".synthesis",
     "cvae": ".cvae",
+    "diffusion": ".diffusion",
     "oracle": ".oracle",
     "far": ".oracle",
     "reference": ".oracle",

@@ -123,3 +123,53 @@ class TextEmbedder:
 @lru_cache(maxsize=1)
 def text_embedder() -> TextEmbedder:
     return TextEmbedder()
+
+
+# --- generators that decode samples (cvae, diffusion) ------------------------------------------------
+def subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    return np.asarray(points)[rng.choice(len(points), size=n, replace=len(points) < n)]
+
+
+class DecodedSamples:
+    """act / act_batch / propose of an agent whose `decode_batch(observations)` gives one raw sample
+    per observation from its rng (the cvae, the diffusion agent): `samples` per request, each backed
+    off the cloud when `backoff` is set, the best fit to the observed cloud kept (agents.fitting)."""
+
+    samples: int = 1
+    backoff: bool = False
+
+    def act(self, obs: dict) -> Grasp:
+        return self.act_batch([obs])[0]
+
+    def propose(self, obs: dict, n: int) -> list[Grasp]:
+        """n raw samples for one request (backed off if asked): the candidates of agents.fitted."""
+        from .fitting import back_off
+
+        decoded = self.decode_batch([obs] * n)
+        return [back_off(g, np.asarray(obs["points"])) for g in decoded] if self.backoff else decoded
+
+    def act_batch(self, observations: list[dict]) -> list[Grasp]:
+        from .fitting import back_off, best_fit
+
+        k = self.samples
+        decoded = self.decode_batch([o for o in observations for _ in range(k)])
+        out = []
+        for j, o in enumerate(observations):
+            mine, pts = decoded[j * k:(j + 1) * k], np.asarray(o["points"])
+            out.append(best_fit([back_off(g, pts) for g in mine] if self.backoff else mine, pts))
+        return out
+
+    def network_inputs(self, observations: list[dict]):
+        """(hands, scales, points / scale (B, n_points, 3), instruction embeddings, hand indices) of a
+        batch, as the networks read them; the points subsampled with the agent's rng."""
+        import torch
+
+        from .base import hand_of
+
+        hands = [self.check_hand(hand_of(o)) for o in observations]
+        n_pts = int(self.config["n_points"])
+        scales = np.array([float(np.asarray(o["scale"]).reshape(-1)[0]) for o in observations])
+        pts = np.stack([subsample(o["points"], n_pts, self.rng) / s for o, s in zip(observations, scales)])
+        text = text_embedder().embed([str(o.get("instruction", "")) for o in observations])
+        hand_ids = torch.tensor([self.codec.hand_index(h) for h in hands])
+        return hands, scales, torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(text), hand_ids

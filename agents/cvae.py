@@ -25,9 +25,8 @@ from torch import nn
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
-from .base import Agent, hand_of, register_agent
-from .common import TEXT_DIM, text_embedder
-from .fitting import back_off, best_fit
+from .base import Agent, register_agent
+from .common import TEXT_DIM, DecodedSamples, subsample  # noqa: F401 (subsample: train_cvae's too)
 
 
 class GraspCodec:
@@ -131,12 +130,8 @@ class GraspCVAE(nn.Module):
         return self.dec(torch.cat([z, c], -1))
 
 
-def subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    return np.asarray(points)[rng.choice(len(points), size=n, replace=len(points) < n)]
-
-
 @register_agent("cvae")
-class CVAEAgent(Agent):
+class CVAEAgent(DecodedSamples, Agent):
     """Only from a checkpoint (`--checkpoint`, written by agents.train_cvae). Options: z_scale
     (default: the value chosen on the val split at training time, in the checkpoint's config);
     samples (1): decode this many z per observation and keep the best fit to the observed cloud
@@ -157,37 +152,14 @@ class CVAEAgent(Agent):
         if int(samples) < 1:
             raise ValueError(f"cvae: samples must be >= 1, got {samples}")
         self.samples, self.backoff = int(samples), bool(backoff)
-        self._embed = None
         self.seed(seed)
-
-    def act(self, obs: dict) -> Grasp:
-        return self.act_batch([obs])[0]
-
-    def act_batch(self, observations: list[dict]) -> list[Grasp]:
-        k = self.samples
-        decoded = self.decode_batch([o for o in observations for _ in range(k)])
-        out = []
-        for j, o in enumerate(observations):
-            mine = decoded[j * k:(j + 1) * k]
-            pts = np.asarray(o["points"])
-            if self.backoff:
-                mine = [back_off(g, pts) for g in mine]
-            out.append(best_fit(mine, pts))
-        return out
 
     def decode_batch(self, observations: list[dict]) -> list[Grasp]:
         """One decoded grasp per observation, z ~ N(0, z_scale^2 I) from the agent's rng."""
-        hands = [self.check_hand(hand_of(o)) for o in observations]
-        n_pts = int(self.config["n_points"])
-        scales = np.array([float(np.asarray(o["scale"]).reshape(-1)[0]) for o in observations])
-        pts = np.stack([subsample(o["points"], n_pts, self.rng) / s for o, s in zip(observations, scales)])
-        self._embed = self._embed or text_embedder()
-        text = self._embed.embed([str(o.get("instruction", "")) for o in observations])
-        hand_ids = torch.tensor([self.codec.hand_index(h) for h in hands])
+        hands, scales, pts, text, hand_ids = self.network_inputs(observations)
         z = self.rng.normal(size=(len(observations), self.model.latent)) * self.z_scale
         with torch.no_grad():
-            c = self.model.condition(torch.as_tensor(pts, dtype=torch.float32), torch.as_tensor(text),
-                                     hand_ids, torch.as_tensor(np.log(scales), dtype=torch.float32))
+            c = self.model.condition(pts, text, hand_ids, torch.as_tensor(np.log(scales), dtype=torch.float32))
             x = self.model.sample(c, torch.as_tensor(z, dtype=torch.float32)).numpy()
         return [Grasp.from_vector(h, self.codec.decode(h, xi, s)) for h, xi, s in zip(hands, x, scales)]
 

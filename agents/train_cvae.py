@@ -137,7 +137,8 @@ def batch_condition(model, data: Tensors, rows: torch.Tensor, n_points: int, rng
     from .cvae import subsample
 
     objs, inv = torch.unique(data.obj[rows], return_inverse=True)
-    pts = torch.tensor(np.stack([subsample(data.cloud[int(o)], n_points, rng) for o in objs]), dtype=torch.float32)
+    pts = torch.tensor(np.stack([subsample(data.cloud[int(o)], n_points, rng) for o in objs]), dtype=torch.float32,
+                       device=data.text.device)  # the device the split's tensors were moved to (train_diffusion: GPU)
     return model.condition(pts, data.text[rows], data.hand[rows], data.scale[rows].log(), index=inv)
 
 
