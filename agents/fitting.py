@@ -124,6 +124,8 @@ MESH_PLANES = 256  # face planes kept per convex mesh geom: all of the Panda pal
 GEOM_KINDS = ("box", "sphere", "capsule", "cylinder", "mesh")  # metrics.geometry.geom_signed_distance's types
 PAIR_MARGIN = 0.01  # m: a point within a geom's bounding sphere + this is tested against it until the next
 #                     NN_REFRESH (the hand moves < ~5 mm in NN_REFRESH steps)
+FIT_CPU_THREADS = 1  # the fit's tensors are small (<= ~1e5 values): on a CPU, more threads only synchronise (2 threads
+#                     took 5x the CPU time of 1 on a shared 2-core machine, for the same wall time or worse)
 SD_EPS = 1e-12  # m^2 under square roots: finite gradients at zero distance
 
 
@@ -248,11 +250,18 @@ def fit_grasps(grasps: list[Grasp], points: np.ndarray, normals: np.ndarray,
     if len(pts) == 0 or nrm.shape != pts.shape:
         raise ValueError(f"fit_grasps: points {pts.shape} and normals {nrm.shape} must be the same non-empty (N, 3)")
     out: list[Grasp | None] = [None] * len(grasps)
-    for hand in sorted({g.hand for g in grasps}):
-        rows = [k for k, g in enumerate(grasps) if g.hand == hand]
-        fitted = _fit_hand(hand, [grasps[k] for k in rows], pts, nrm, None if targets is None else [targets[k] for k in rows])
-        for k, g in zip(rows, fitted):
-            out[k] = g if depth_cm(g, pts) <= depth_cm(grasps[k], pts) else grasps[k]
+    threads = torch.get_num_threads()
+    if fit_device().type == "cpu":
+        torch.set_num_threads(FIT_CPU_THREADS)
+    try:
+        for hand in sorted({g.hand for g in grasps}):
+            rows = [k for k, g in enumerate(grasps) if g.hand == hand]
+            fitted = _fit_hand(hand, [grasps[k] for k in rows], pts, nrm,
+                               None if targets is None else [targets[k] for k in rows])
+            for k, g in zip(rows, fitted):
+                out[k] = g if depth_cm(g, pts) <= depth_cm(grasps[k], pts) else grasps[k]
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 
