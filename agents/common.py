@@ -1,5 +1,5 @@
 """Pieces several agents share: placing a hand to face a point, an object shape descriptor, the
-MiniLM sentence embedder, and the grasp <-> network-vector encoding of the learned agents.
+MiniLM sentence embedder, and the act / propose of the generators that decode samples (cvae, diffusion).
 
 Why these live here: the random, far and synthesis-free agents all place a hand "facing the object";
 retrieval and the CVAE both embed instructions; one implementation each (derive, do not duplicate).
