@@ -20,6 +20,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
+from mg_env.cache import folder_lock
 from mg_env.cli import Parser, UsageError, int_at_least, make_folder, run
 from mg_env.physics import ROBUST_K
 
@@ -178,8 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(f"--out {a.out} is the source dataset; write the re-judged one to another folder")
     _check_out(Path(a.out))
     make_folder(a.out)
-    print(json.dumps(rejudge(a.src, a.out, a.objects, a.workers, robust_k=a.robust,
-                             cross_check=None if a.cross_check == "none" else a.cross_check, hands=a.hands), indent=1))
+    with folder_lock(Path(a.out), "rejudge"):  # two rejudges into one folder would race on its shards
+        summary = rejudge(a.src, a.out, a.objects, a.workers, robust_k=a.robust,
+                          cross_check=None if a.cross_check == "none" else a.cross_check, hands=a.hands)
+    print(json.dumps(summary, indent=1))
     return 0
 
 

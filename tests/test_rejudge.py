@@ -80,3 +80,21 @@ def test_merge_takes_each_finished_object_once(tmp_path):
     assert sorted(g.grasp_id for g in ds.grasps) == sorted(g.grasp_id for g in ref.grasps)
     sources = json.loads((tmp_path / "dst" / "build.json").read_text())["object_sources"]
     assert sources == {"cube_6cm": str(half), "mug_000": str(FIXTURE)}
+
+
+def test_a_second_rejudge_into_one_folder_is_refused(tmp_path, capsys):
+    import fcntl
+
+    from dataset_tools.rejudge import main
+    from mg_env.cli import run
+
+    out = tmp_path / "dst"
+    out.mkdir()
+    with open(out / ".lock", "a+") as held:  # what a running rejudge holds
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 12345 since now\n")
+        held.flush()
+        assert run(main, [str(FIXTURE), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "is being written by another rejudge (pid 12345" in err and err.count("\n") == 1, err
+    assert not (out / "shards").exists()
