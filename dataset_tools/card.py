@@ -299,7 +299,7 @@ def _rejudge_lines(s: dict) -> list[str]:
              "| Hand | Before | Kept | Survival | Most common failures |", "|---|---|---|---|---|"]
     for h in hands:
         d = r["per_hand"][h]
-        top = ", ".join(f"{why} ({n})" for why, n in list(d["failures"].items())[:3])
+        top = ", ".join(f"{why} ({n})" for why, n in sorted(d["failures"].items(), key=lambda kv: -kv[1])[:3])
         lines.append(f"| {h} | {d['before']} | {d['after']} | {d['survival']:.2f} | {top} |")
     eng = [(h, r["per_hand"][h]["engines"]) for h in hands if "engines" in r["per_hand"][h]]
     if eng:

@@ -1,5 +1,6 @@
 """Dataset files, conversations and the build CLI (resume, workers, Ray, determinism)."""
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -259,3 +260,35 @@ def test_v1_loads_by_name_with_its_counts_splits_and_checksums(monkeypatch):
         for split, frac in (("train", 0.8), ("val", 0.1), ("test", 0.1)):
             assert abs(c[split] - frac * n) <= 1, (cat, dict(c))
     assert {g.split for g in ds.grasps} == {"train", "val", "test"}
+
+
+V2 = Path(__file__).parents[1] / "datasets" / "multigraspset_v2"
+
+
+@pytest.mark.slow  # the first load regenerates v2's conversations (not in git) from its grasps
+def test_v2_loads_by_name_with_labels_that_have_a_margin(monkeypatch):
+    """v2 is v1 re-judged: every grasp is one of v1's, held in the single trial and in all K perturbed
+    trials, judged by MuJoCo too; counts, splits and checksums are what the re-judge wrote."""
+    from collections import Counter
+
+    from mg_env.datasets import DATASET_FILES, file_digest
+    from mg_env.objects import split_of
+
+    monkeypatch.chdir(V2.parents[1])
+    monkeypatch.delenv("MG_ENV_DATASETS", raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # v2 records its geometry: no GeometryWarning here
+        ds = load_dataset("multigraspset_v2")
+    manifest = json.loads((V2 / "manifest.json").read_text())
+    for name in DATASET_FILES:
+        assert file_digest(V2 / name) == manifest["files"][name], name
+    rejudge = json.loads((V2 / "rejudge.json").read_text())
+    assert rejudge["robust_k"] == 8 and rejudge["cross_check"] == "mujoco"
+    per_hand = Counter(g.hand for g in ds.grasps)
+    assert per_hand == {h: d["after"] for h, d in rejudge["per_hand"].items()}
+    assert len(ds.grasps) == manifest["counts"]["grasps"] and len(ds.conversations) == manifest["counts"]["conversations"]
+    assert all(g.robustness == 1.0 and g.cross_check == "mujoco" for g in ds.grasps)
+    assert all(g.split == split_of(g.object_id) for g in ds.grasps)
+    # every v2 grasp is a v1 grasp (same object, hand and vector), none invented
+    v1 = {(g.object_id, g.hand, tuple(np.round(g.vector, 5))) for g in load_dataset("multigraspset_v1").grasps}
+    assert all((g.object_id, g.hand, tuple(np.round(g.vector, 5))) in v1 for g in ds.grasps)
