@@ -4,8 +4,8 @@ adaptation; with the cvae as base this is the paper's GraspTTA row).
     agent = make_agent("fitted", base="retrieval", base_args={"dataset": "multigraspset_v1"}, n_candidates=8)
 
 The base proposes `n_candidates` grasps where it can (`candidates`): an agent with a `propose(obs, n)`
-method is asked for n; retrieval transfers its n nearest distinct training grasps; the cvae decodes n
-latent samples; any other agent gives its one `act`. Each proposal is fitted on the observation's
+method is asked for n (the cvae and the diffusion agent decode n samples); retrieval transfers its n
+nearest distinct training grasps; any other agent gives its one `act`. Each proposal is fitted on the observation's
 `points` / `normals` (agents.fitting.fit_grasps: the cloud only, never the mesh or the physics; a fit
 that raises a proposal's cloud penetration is discarded) and the grasp of lowest `fit_cost` on the
 cloud is returned (the base's order breaks ties).
@@ -19,7 +19,7 @@ import numpy as np
 from mg_env.grasp import Grasp
 
 from .base import Agent, make_agent, register_agent
-from .fitting import back_off, fit_cost, fit_grasps
+from .fitting import fit_cost, fit_grasps
 
 N_CANDIDATES = 8  # proposals fitted per grasp: retrieval's 8 nearest transfers span a few train objects and
 #                   instructions; the fit of 8 is one batch (~0.5-1 s on 2 CPU cores, docs/agents.md)
@@ -27,17 +27,12 @@ N_CANDIDATES = 8  # proposals fitted per grasp: retrieval's 8 nearest transfers 
 
 def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
     """Up to n proposals of `base` for `obs`, its preferred first (module docstring)."""
-    from .cvae import CVAEAgent
     from .retrieval import RetrievalAgent
 
-    if hasattr(base, "propose"):
+    if hasattr(base, "propose"):  # the cvae and the diffusion agent (agents.common.DecodedSamples)
         return list(base.propose(obs, n))
     if isinstance(base, RetrievalAgent):
         return [base.transfer(i, obs) for i in base.neighbours(obs, n)]
-    if isinstance(base, CVAEAgent):
-        pts = np.asarray(obs["points"])
-        decoded = base.decode_batch([obs] * n)
-        return [back_off(g, pts) for g in decoded] if base.backoff else decoded
     return [base.act(obs)]
 
 

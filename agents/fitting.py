@@ -1,6 +1,8 @@
-"""Point-cloud checks of a proposed grasp, for agents that pick or fix their proposals with the
-observation only (never the mesh, never the physics): back a hand off until it clears the cloud,
-and rank candidates by how well they sit on it. Used by retrieval (transfers) and cvae (samples)."""
+"""Point-cloud checks and fits of a proposed grasp, for agents that pick or fix their proposals with the
+observation only (never the mesh, never the physics): back a hand off until it clears the cloud, rank
+candidates by how well they sit on it (retrieval's transfers, the cvae's samples), and fit proposals on
+the cloud by a short batched torch optimisation (`fit_grasps`; the `fitted` agent wraps any agent with it).
+"""
 from __future__ import annotations
 
 from functools import lru_cache
@@ -156,9 +158,8 @@ class TorchHandVolume:
         meshes = [k for k, g in enumerate(geoms) if g.type == "mesh"]
         self.mesh_slot = torch.zeros(len(geoms), dtype=torch.long, device=device)
         self.mesh_slot[meshes] = torch.arange(len(meshes), device=device)
-        if meshes:
-            self.planes = torch.as_tensor(np.stack([_plane_subset(geoms[k].planes, MESH_PLANES) for k in meshes]), **kw)
-            self.box = torch.as_tensor(np.stack([geoms[k].box for k in meshes]), **kw)
+        self.planes = [torch.as_tensor(_plane_subset(geoms[k].planes, MESH_PLANES), **kw) for k in meshes]
+        self.box = [torch.as_tensor(geoms[k].box, **kw) for k in meshes]
 
     def near_pairs(self, poses: torch.Tensor, x: torch.Tensor, margin: float,
                    tree: cKDTree | None = None) -> tuple[torch.Tensor, ...]:
@@ -181,7 +182,7 @@ class TorchHandVolume:
                              m: torch.Tensor) -> torch.Tensor:
         """(P,) signed distance (m, negative inside) of point x[m] to geom g of candidate b's posed hand,
         per index triple (near_pairs); exact for primitives, a lower bound inside meshes (MESH_PLANES)."""
-        T = poses[b, self.link[g]] @ self.pose[g]  # (P, 4, 4)
+        T = (poses[:, self.link] @ self.pose)[b, g]  # (P, 4, 4): B x G products, then gathered
         p = torch.einsum("pji,pj->pi", T[:, :3, :3], x[m] - T[:, :3, 3])  # point in the geom's frame
         s = self.size[g]
         sd = torch.zeros(len(m), dtype=x.dtype, device=x.device)
@@ -204,10 +205,15 @@ class TorchHandVolume:
                 e = torch.stack([_norm(q[:, :2]) - r[:, 0], q[:, 2].abs() - r[:, 1]], -1)
                 d = e.max(-1).values.clamp(max=0) + _norm(e.clamp(min=0))
             else:
-                j = self.mesh_slot[g[sel]]
-                planes, box = self.planes[j], self.box[j]  # (S, K, 4), (S, 2, 3)
-                d = (torch.einsum("sj,skj->sk", q, planes[..., :3]) - planes[..., 3]).max(-1).values
-                d = torch.maximum(d, torch.maximum(box[:, 0] - q, q - box[:, 1]).max(-1).values)
+                d = torch.zeros(len(sel), dtype=x.dtype, device=x.device)
+                slot = self.mesh_slot[g[sel]]
+                for j in range(len(self.planes)):  # per mesh geom: one (n, 3) x (3, K) product, no gathered planes
+                    mine = torch.nonzero(slot == j).flatten()
+                    if len(mine) == 0:
+                        continue
+                    qj, box = q[mine], self.box[j]
+                    dj = (qj @ self.planes[j][:, :3].T - self.planes[j][:, 3]).max(-1).values
+                    d = d.index_put((mine,), torch.maximum(dj, torch.maximum(box[0] - qj, qj - box[1]).max(-1).values))
             sd = sd.index_put((sel,), d)
         return sd
 
@@ -219,7 +225,7 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
 def _plane_subset(planes: np.ndarray, k: int) -> np.ndarray:
     """k of a convex hull's face planes, farthest-point sampled by normal (all of them when there are fewer)."""
     if len(planes) <= k:
-        return np.concatenate([planes, np.repeat(planes[:1], k - len(planes), 0)])
+        return planes
     chosen = [0]
     d = np.linalg.norm(planes[:, :3] - planes[0, :3], axis=1)
     for _ in range(k - 1):
