@@ -77,6 +77,22 @@ def make_samples(ds: GraspDataset, split: str = "test", hands: list[str] | None 
     return sorted(out, key=lambda s: (s.hand, s.object_id, s.id))
 
 
+def training_samples(ds: GraspDataset, dataset: str) -> tuple[list[Sample], list[Sample], str, tuple[str, ...]]:
+    """(train samples, val samples, how val was chosen, hands: the built-in ones first) for a trainer;
+    a dataset without val objects (the tiny fixture) validates on train and says so."""
+    from mg_env.cli import UsageError
+
+    train_s, val_s = make_samples(ds, "train"), make_samples(ds, "val")
+    if not train_s:
+        raise UsageError(f"--dataset {dataset} has no train samples")
+    val_note = "val split"
+    if not val_s:
+        val_s, val_note = train_s, "no val split in this dataset: train samples used for validation"
+    hands = tuple(h for h in ("allegro", "shadow", "panda") if any(s.hand == h for s in train_s))
+    hands += tuple(sorted({s.hand for s in train_s} - set(hands)))
+    return train_s, val_s, val_note, hands
+
+
 def subset(samples: list[Sample], limit: int | None, seed: int) -> list[Sample]:
     """At most `limit` samples per hand, drawn with `seed` (the same for every agent), kept sorted."""
     if limit is None:

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from mg_env.cache import atomic_write_json
-from mg_env.cli import (UsageError, about, arg, float_in, int_at_least, make_folder, parser_from_dataclass,
+from mg_env.cli import (about, arg, float_in, int_at_least, make_folder, parser_from_dataclass,
                         positive_float, run)
 
 
@@ -164,7 +164,7 @@ def train(args: Args) -> dict:
 
     from .common import text_embedder
     from .cvae import CVAEAgent, GraspCodec, build_model
-    from .samples import make_samples
+    from .samples import training_samples
 
     t_start = time.perf_counter()
     torch.manual_seed(args.seed)
@@ -173,14 +173,7 @@ def train(args: Args) -> dict:
     with about("--dataset"):
         ds = load_dataset(args.dataset)
     out = make_folder(args.out)
-    train_s, val_s = make_samples(ds, "train"), make_samples(ds, "val")
-    if not train_s:
-        raise UsageError(f"--dataset {args.dataset} has no train samples")
-    val_note = "val split"
-    if not val_s:  # the tiny fixture has no val objects: validate on train (said in the config)
-        val_s, val_note = train_s, "no val split in this dataset: train samples used for validation"
-    hands = tuple(h for h in ("allegro", "shadow", "panda") if any(s.hand == h for s in train_s))
-    hands += tuple(sorted({s.hand for s in train_s} - set(hands)))
+    train_s, val_s, val_note, hands = training_samples(ds, args.dataset)
     codec = GraspCodec(hands)
     clouds = object_clouds({s.object_id for s in train_s + val_s})
     embed = text_embedder().embed

@@ -205,7 +205,7 @@ def train(args: Args) -> dict:
 
     from .cvae import GraspCodec
     from .diffusion import DiffusionAgent, Standardiser, build_model
-    from .samples import make_samples, subset
+    from .samples import subset, training_samples
     from .train_cvae import HandPoints, Tensors, object_clouds
 
     t_wall0, t_cpu0 = time.perf_counter(), time.process_time()
@@ -217,15 +217,8 @@ def train(args: Args) -> dict:
     with about("--dataset"):
         ds = load_dataset(args.dataset)
     out = make_folder(args.out)
-    train_s, val_s = make_samples(ds, "train"), make_samples(ds, "val")
-    if not train_s:
-        raise UsageError(f"--dataset {args.dataset} has no train samples")
-    val_note = "val split"
-    if not val_s:  # the tiny fixture has no val objects: validate on train (said in the config)
-        val_s, val_note = train_s, "no val split in this dataset: train samples used for validation"
+    train_s, val_s, val_note, hands = training_samples(ds, args.dataset)
     val_s = subset(val_s, args.val_per_hand, args.seed)
-    hands = tuple(h for h in ("allegro", "shadow", "panda") if any(s.hand == h for s in train_s))
-    hands += tuple(sorted({s.hand for s in train_s} - set(hands)))
     codec = GraspCodec(hands)
     clouds = object_clouds({s.object_id for s in train_s + val_s})
     embed = cached_embed(out / "text.npz")

@@ -592,6 +592,18 @@ def _mjcf_main(argv: list[str]) -> int:
     return mod.main(argv)
 
 
+def add_entry_arguments(ap) -> None:
+    """The options of a library entry that every importer shares: mass, pieces, library, id, overwrite."""
+    mass = ap.add_mutually_exclusive_group()
+    mass.add_argument("--density", type=float_in(*DENSITY_RANGE), default=None,
+                      help=f"kg/m^3, {DENSITY_RANGE[0]:g}-{DENSITY_RANGE[1]:g} (default: the category's)")
+    mass.add_argument("--mass", type=positive_float, default=None, help="kg; the density becomes mass / volume")
+    ap.add_argument("--allow-pieces", action="store_true", help="import an object of disconnected pieces")
+    ap.add_argument("--library", default=None, help="library folder (default $MG_ENV_LIBRARY or the cache)")
+    ap.add_argument("--id", dest="object_id", default=None, help="object id: lower-case letters, digits, _")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing entry (atomically)")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(t.lower().endswith(".xml") for t in argv if not t.startswith("-")):  # a MuJoCo object XML
@@ -608,14 +620,7 @@ def main(argv: list[str] | None = None) -> int:
                       help="scale so that the largest extent is this many metres (e.g. 0.12)")
     ap.add_argument("--up", default="auto", choices=UP_AXES,
                     help="the file's up axis, turned to +z (auto: y for GLB/GLTF as glTF specifies, else z)")
-    mass = ap.add_mutually_exclusive_group()
-    mass.add_argument("--density", type=float_in(*DENSITY_RANGE), default=None,
-                      help=f"kg/m^3, {DENSITY_RANGE[0]:g}-{DENSITY_RANGE[1]:g} (default: the category's)")
-    mass.add_argument("--mass", type=positive_float, default=None, help="kg; the density becomes mass / volume")
-    ap.add_argument("--allow-pieces", action="store_true", help="import an object of disconnected pieces")
-    ap.add_argument("--library", default=None, help="library folder (default $MG_ENV_LIBRARY or the cache)")
-    ap.add_argument("--id", dest="object_id", default=None, help="object id: lower-case letters, digits, _")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing entry (atomically)")
+    add_entry_arguments(ap)
     a = ap.parse_args(argv)
     from mg_env.objects.library import library_metas, library_root
 

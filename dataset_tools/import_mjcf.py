@@ -42,10 +42,11 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from mg_env.cli import Parser, float_in, positive_float, run
+from mg_env.cli import Parser, positive_float, run
 
-from .import_mesh import (DENSITY_RANGE, MIN_FACES, SIZE_RANGE, SIZE_WARN, MeshImportWarning, _slug, check_finite,
-                          check_mass_args, check_object_id, pieces, read_parts, repair, resolve_density, summary)
+from .import_mesh import (MIN_FACES, SIZE_RANGE, SIZE_WARN, MeshImportWarning, _slug, add_entry_arguments,
+                          check_finite, check_mass_args, check_object_id, pieces, read_parts, repair, resolve_density,
+                          summary)
 
 # A cylinder's / capsule's circle is a regular polygon of this many corners in the collision model: its
 # radius is at most r * (1 - cos(pi / 32)) = 0.5 % short between corners (0.1 mm on a 2 cm can).
@@ -526,14 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("path", help="a MuJoCo object XML (MJCF)")
     ap.add_argument("--category", required=True, help="a category of mg_env.objects (its parts, density) or a new name")
     ap.add_argument("--scale", type=positive_float, default=1.0, help="extra factor after the XML's own scale")
-    mass = ap.add_mutually_exclusive_group()
-    mass.add_argument("--density", type=float_in(*DENSITY_RANGE), default=None,
-                      help=f"kg/m^3, {DENSITY_RANGE[0]:g}-{DENSITY_RANGE[1]:g} (default: the category's)")
-    mass.add_argument("--mass", type=positive_float, default=None, help="kg; the density becomes mass / volume")
-    ap.add_argument("--allow-pieces", action="store_true", help="import an object of disconnected pieces")
-    ap.add_argument("--library", default=None, help="library folder (default $MG_ENV_LIBRARY or the cache)")
-    ap.add_argument("--id", dest="object_id", default=None, help="object id: lower-case letters, digits, _")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing entry (atomically)")
+    add_entry_arguments(ap)
     a = ap.parse_args(argv)
     from mg_env.objects.library import library_metas, library_root
 
