@@ -9,16 +9,16 @@ barely notice it. Writes bench/results/margins_<dataset>.json and prints a line 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
+import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from mg_env.cli import machine
+from mg_env.cli import Parser, int_at_least, machine, run
 
 OUT = Path(__file__).parent / "results"
 NUDGE_POSITION = 0.0005  # m: half a millimetre, a quarter of the robust verdict's +-1 mm per axis
@@ -43,11 +43,11 @@ def main(argv: list[str] | None = None) -> int:
     from mg_env.envs.grasp_env import MultiGraspEnv
     from mg_env.robust import perturbed
 
-    ap = argparse.ArgumentParser(prog="python bench/margins.py", description=__doc__.split("\n\n")[0])
+    ap = Parser(prog="python bench/margins.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", default="multigraspset_v2", help="dataset name or folder")
-    ap.add_argument("--per-hand", type=int, default=100, help="grasps sampled per hand")
-    ap.add_argument("--split", default="train", help="split to sample from")
-    ap.add_argument("--seed", type=int, default=0, help="sample and nudge seed")
+    ap.add_argument("--per-hand", type=int_at_least(1), default=100, help="grasps sampled per hand")
+    ap.add_argument("--split", default="train", choices=["train", "val", "test"], help="split to sample from")
+    ap.add_argument("--seed", type=int_at_least(0), default=0, help="sample and nudge seed")
     a = ap.parse_args(argv)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         per_hand[hand] = {"grasps": n, "hold_here": held / n, "flip_under_nudge": flipped / n,
                           "nudged_failures": failures}
         print(f"{hand}: {n} grasps, hold here {held}/{n}, verdict flips under the nudge {flipped}/{n}")
-    doc = {"command": "python bench/margins.py " + " ".join(argv or []), "dataset": str(a.dataset),
+    doc = {"command": " ".join(["python bench/margins.py", *(sys.argv[1:] if argv is None else argv)]), "dataset": str(a.dataset),
            "split": a.split, "seed": a.seed, "nudge": {"position_m": NUDGE_POSITION, "rotation_deg": 0.5},
            "machine": machine(), "wall_s": round(time.perf_counter() - t0, 1), "per_hand": per_hand}
     OUT.mkdir(exist_ok=True)
@@ -89,6 +89,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
-    raise SystemExit(main(sys.argv[1:]))
+    raise SystemExit(run(main))
