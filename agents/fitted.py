@@ -7,8 +7,9 @@ The base proposes `n_candidates` grasps where it can (`candidates`): an agent wi
 method is asked for n (the cvae and the diffusion agent decode n samples); retrieval transfers its n
 nearest distinct training grasps; any other agent gives its one `act`. Each proposal is fitted on the observation's
 `points` / `normals` (agents.fitting.fit_grasps: the cloud only, never the mesh or the physics; a fit
-that raises a proposal's cloud penetration is discarded) and the grasp of lowest `fit_cost` on the
-cloud is returned (the base's order breaks ties).
+that raises a proposal's cloud penetration is discarded). `rank="before"` (default): the proposal of lowest
+`fit_cost` on the cloud is fitted and returned; `rank="after"`: every proposal is fitted and the fitted
+grasp of lowest `fit_cost` is returned (the base's order breaks ties).
 """
 from __future__ import annotations
 
@@ -21,8 +22,12 @@ from mg_env.grasp import Grasp
 from .base import Agent, make_agent, register_agent
 from .fitting import fit_cost, fit_grasps
 
-N_CANDIDATES = 8  # proposals fitted per grasp: retrieval's 8 nearest transfers span a few train objects and
-#                   instructions; the fit of 8 is one batch (~0.5-1 s on 2 CPU cores, docs/agents.md)
+# "before": rank the proposals by fit_cost, fit the best one; "after": fit them all, rank the fitted ones. On
+# v1's test split (retrieval base, docs/agents.md) "after" held 0.63, "before" 0.68: the fit brings every
+# candidate onto the cloud, so their fit_cost no longer tells them apart; "before" also costs one fit, not N.
+RANKS = ("before", "after")
+N_CANDIDATES = 8  # proposals per grasp: retrieval's 8 nearest transfers span a few train objects and instructions
+#                   (ranking 8 without a fit: 0.62 -> 0.77 held on v1's test split); ranking them costs ~0.1 s
 
 
 def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
@@ -36,7 +41,7 @@ def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
     return [base.act(obs)]
 
 
-def rank(grasps: list[Grasp], points: np.ndarray) -> tuple[Grasp, list[float]]:
+def rank_by_fit(grasps: list[Grasp], points: np.ndarray) -> tuple[Grasp, list[float]]:
     """The grasp of lowest fit_cost on the cloud (the first of equals) and every grasp's cost."""
     from scipy.spatial import cKDTree
 
@@ -47,14 +52,18 @@ def rank(grasps: list[Grasp], points: np.ndarray) -> tuple[Grasp, list[float]]:
 
 @register_agent("fitted")
 class Fitted(Agent):
-    """A base agent's proposals fitted on the observed cloud and ranked. Options: base (agent name),
+    """A base agent's proposals ranked and fitted on the observed cloud. Options: base (agent name),
     base_args (its options, a dict), base_checkpoint (its folder), n_candidates (8, >= 1: proposals
-    fitted per grasp, where the base can give several)."""
+    per grasp, where the base can give several), rank ("before": rank the proposals, fit the best;
+    "after": fit every proposal, rank the fitted ones; see RANKS)."""
 
     def __init__(self, base: Agent | str = "retrieval", base_args: dict | None = None,
-                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES):
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, rank: str = "before"):
         if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"fitted agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
+        if rank not in RANKS:
+            raise ValueError(f"fitted agent: rank must be one of {list(RANKS)}, got {rank!r}")
+        self.rank = rank
         if base_args is not None and not isinstance(base_args, dict):
             raise ValueError(f"fitted agent: base_args must be a dict of the base's options, got {base_args!r}")
         if isinstance(base, str):
@@ -62,7 +71,7 @@ class Fitted(Agent):
         self.base, self.n_candidates = base, int(n_candidates)
         self.hands = base.hands
         self.name = f"{base.name}+fit"
-        self.counts = {"grasps": 0, "candidates": 0, "kept_proposal": 0}
+        self.counts = {"grasps": 0, "candidates": 0, "fitted": 0, "kept_proposal": 0}
         self.t_fit = 0.0
         self.seed(0)
 
@@ -75,17 +84,19 @@ class Fitted(Agent):
 
     def act(self, obs: dict) -> Grasp:
         pts, nrm = np.asarray(obs["points"]), np.asarray(obs["normals"])
-        props = candidates(self.base, obs, self.n_candidates)
+        proposals = candidates(self.base, obs, self.n_candidates)
         t0 = time.process_time()
+        props = [rank_by_fit(proposals, pts)[0]] if self.rank == "before" else proposals
         fitted = fit_grasps(props, pts, nrm)
-        best, _ = rank(fitted, pts)
+        best, _ = rank_by_fit(fitted, pts)
         self.t_fit += time.process_time() - t0
         self.counts["grasps"] += 1
-        self.counts["candidates"] += len(props)
-        self.counts["kept_proposal"] += sum(f is p for f, p in zip(fitted, props))
+        self.counts["candidates"] += len(proposals)
+        self.counts["fitted"] += len(props)
+        self.counts["kept_proposal"] += sum(f is p for f, p in zip(fitted, props))  # fits the never-worse rule refused
         return best
 
     def stats(self) -> dict:
         n = max(1, self.counts["grasps"])
-        return {**self.counts, "fit_cpu_s_per_grasp": self.t_fit / n, **{f"base_{k}": v for k, v in self.base.stats().items()}}
+        return {**self.counts, "rank_fit_cpu_s_per_grasp": self.t_fit / n, **{f"base_{k}": v for k, v in self.base.stats().items()}}
 

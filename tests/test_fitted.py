@@ -135,12 +135,15 @@ def test_a_finger_given_a_target_region_is_pulled_onto_it(cube, fixture_grasps):
 def test_fitted_agent_through_the_evaluation_command(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["--dataset", str(FIXTURE), "--split", "all", "--limit", "1", "--out", str(out), "--no-progress"]
-    assert main(["--agent", "fitted", "--agent-arg", "base=random", "--agent-arg", "n_candidates=2", *args]) == 0
+    assert main(["--agent", "fitted", "--agent-arg", "base=random", "--agent-arg", "n_candidates=2",
+                 "--agent-arg", "rank=after", *args]) == 0
     assert "| random+fit |" in capsys.readouterr().out
     recs = read_records(out / "records.jsonl")
     assert len(recs) == 3 and all(np.isfinite(r["cd_cm"]) for r in recs)
     stats = json.loads((out / "summary.json").read_text())["meta"]["agent_stats"]
     assert stats["grasps"] == 3 and stats["candidates"] == 3  # the random agent proposes one
+    with pytest.raises(ValueError, match="rank must be one of"):
+        make_agent("fitted", base="random", rank="sideways")
     with pytest.raises(ValueError, match="n_candidates must be an integer >= 1"):
         main(["--agent", "fitted", "--agent-arg", "base=random", "--agent-arg", "n_candidates=0",
               *args[:-3], "--out", str(tmp_path / "bad")])
@@ -154,4 +157,4 @@ def test_retrieval_proposes_its_k_nearest_transfers(cube):
     props = candidates(agent.base, obs, 3)
     assert len(props) == 3 and len({tuple(p.to_vector()) for p in props}) == 3
     g = agent.act(obs)
-    assert g.hand == "panda" and agent.counts["candidates"] == 3
+    assert g.hand == "panda" and agent.counts["candidates"] == 3 and agent.counts["fitted"] == 1  # rank="before"
