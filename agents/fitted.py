@@ -20,7 +20,7 @@ import numpy as np
 from mg_env.grasp import Grasp
 
 from .base import Agent, make_agent, register_agent
-from .fitting import fit_cost, fit_grasps
+from .fitting import best_fit, fit_grasps
 
 # "before": rank the proposals by fit_cost, fit the best one; "after": fit them all, rank the fitted ones. On
 # v1's test split (retrieval base, docs/agents.md) "after" held 0.63, "before" 0.68: the fit brings every
@@ -39,15 +39,6 @@ def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
     if isinstance(base, RetrievalAgent):
         return [base.transfer(i, obs) for i in base.neighbours(obs, n)]
     return [base.act(obs)]
-
-
-def rank_by_fit(grasps: list[Grasp], points: np.ndarray) -> tuple[Grasp, list[float]]:
-    """The grasp of lowest fit_cost on the cloud (the first of equals) and every grasp's cost."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(np.asarray(points, np.float64))
-    costs = [fit_cost(g, points, tree) for g in grasps]
-    return grasps[int(np.argmin(costs))], costs
 
 
 @register_agent("fitted")
@@ -86,9 +77,9 @@ class Fitted(Agent):
         pts, nrm = np.asarray(obs["points"]), np.asarray(obs["normals"])
         proposals = candidates(self.base, obs, self.n_candidates)
         t0 = time.process_time()
-        props = [rank_by_fit(proposals, pts)[0]] if self.rank == "before" else proposals
+        props = [best_fit(proposals, pts)] if self.rank == "before" else proposals
         fitted = fit_grasps(props, pts, nrm)
-        best, _ = rank_by_fit(fitted, pts)
+        best = best_fit(fitted, pts)
         self.t_fit += time.process_time() - t0
         self.counts["grasps"] += 1
         self.counts["candidates"] += len(proposals)
