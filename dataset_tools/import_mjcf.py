@@ -45,8 +45,8 @@ from scipy.spatial.transform import Rotation
 from mg_env.cli import Parser, positive_float, run
 
 from .import_mesh import (MIN_FACES, SIZE_RANGE, SIZE_WARN, MeshImportWarning, _slug, add_entry_arguments,
-                          check_finite, check_mass_args, check_object_id, pieces, read_parts, repair, resolve_density,
-                          summary)
+                          check_finite, check_mass_args, check_object_id, entry_lock, pieces, read_parts, repair,
+                          resolve_density, summary)
 
 # A cylinder's / capsule's circle is a regular polygon of this many corners in the collision model: its
 # radius is at most r * (1 - cos(pi / 32)) = 0.5 % short between corners (0.1 mm on a 2 cm can).
@@ -470,54 +470,55 @@ def import_mjcf(path: str | Path, category: str, *, object_id: str | None = None
     root = Path(library) if library is not None else library_root()
     if oid in PRIMITIVES or (oid.rpartition("_")[0] in CATEGORIES and oid.rpartition("_")[2].isdigit()):
         raise ValueError(f"id {oid!r} is reserved for a built-in object; pass --id")
-    if (root / oid / "meta.json").exists() and not overwrite:
-        raise ValueError(f"{root / oid} already exists (use --overwrite or another --id)")
-    parts, hulls, info = mjcf_object(path, scale)
-    notes = info["notes"]
-    names = list(parts)
-    lo = np.min([m.bounds[0] for m in parts.values()], axis=0)
-    hi = np.max([m.bounds[1] for m in parts.values()], axis=0)
-    mesh, labels = assemble(parts, names, what=str(path))  # centres the union's bounding box at the origin
-    shift = -(lo + hi) / 2
-    size = float(mesh.extents.max())
-    if not SIZE_RANGE[0] <= size <= SIZE_RANGE[1]:
-        raise ValueError(f"{path}: object is {size:.4g} m across (the XML's scale times --scale {scale:g}); "
-                         f"expected {SIZE_RANGE[0]}-{SIZE_RANGE[1]} m: pass --scale")
-    if not SIZE_WARN[0] <= size <= SIZE_WARN[1]:
-        warnings.warn(f"{path}: object is {100 * size:.1f} cm across, outside the {100 * SIZE_WARN[0]:g}-"
-                      f"{100 * SIZE_WARN[1]:g} cm the hands can grasp", MeshImportWarning, stacklevel=2)
-    if hulls is not None:
-        hulls = [np.asarray(h + shift, dtype=np.float32) for h in hulls]
-        _check_collision_box(mesh, hulls, path, notes)
-    ps = pieces(mesh, labels, names)
-    if len(ps) > 1:
-        gaps = [p["gap_m"] for p in ps[1:] if p["gap_m"] is not None]
-        msg = (f"{path}: the object falls apart into {len(ps)} disconnected pieces (the largest measured gap to the "
-               f"rest {1000 * max(gaps, default=0.0):.2f} mm)")
-        if not allow_pieces:
-            raise ValueError(msg + "; import it with --allow-pieces to keep them as one rigid object")
-        notes.append(msg)
-        warnings.warn(msg + " (imported anyway: --allow-pieces)", MeshImportWarning, stacklevel=2)
-    dens, dens_source = resolve_density(category, density, mass, float(mesh.volume))
-    if density is not None and density_source:
-        dens_source = density_source
-    total = dens * float(mesh.volume)
-    msg = check_mass_for_size(total, mesh.extents, str(path))
-    if msg:
-        notes.append(msg)
-        warnings.warn(msg, MeshImportWarning, stacklevel=2)
-    meta = {
-        "object_id": oid, "category": category, "part_names": names, "density": dens,
-        "density_source": dens_source, "mass_kg": total, "source": "mjcf", "source_path": str(path.resolve()),
-        "units": "m", "scale": float(scale), "up": "z", "n_faces": int(len(mesh.faces)),
-        "volume_m3": float(mesh.volume), "extents_m": [float(x) for x in mesh.extents], "pieces": ps,
-        "repairs": notes, "collision": {"method": "mjcf" if hulls is not None else "coacd",
-                                        "source": info["collision_source"],
-                                        "pieces": None if hulls is None else len(hulls)},
-        **(extra_meta or {}),
-    }
-    write_library_object(root, oid, mesh, labels, meta, hulls=hulls)
-    load_asset.cache_clear()  # this process must not go on with a replaced entry's old geometry
+    with entry_lock(root, oid):  # from the existence check to the write: one import of this id at a time
+        if (root / oid / "meta.json").exists() and not overwrite:
+            raise ValueError(f"{root / oid} already exists (use --overwrite or another --id)")
+        parts, hulls, info = mjcf_object(path, scale)
+        notes = info["notes"]
+        names = list(parts)
+        lo = np.min([m.bounds[0] for m in parts.values()], axis=0)
+        hi = np.max([m.bounds[1] for m in parts.values()], axis=0)
+        mesh, labels = assemble(parts, names, what=str(path))  # centres the union's bounding box at the origin
+        shift = -(lo + hi) / 2
+        size = float(mesh.extents.max())
+        if not SIZE_RANGE[0] <= size <= SIZE_RANGE[1]:
+            raise ValueError(f"{path}: object is {size:.4g} m across (the XML's scale times --scale {scale:g}); "
+                             f"expected {SIZE_RANGE[0]}-{SIZE_RANGE[1]} m: pass --scale")
+        if not SIZE_WARN[0] <= size <= SIZE_WARN[1]:
+            warnings.warn(f"{path}: object is {100 * size:.1f} cm across, outside the {100 * SIZE_WARN[0]:g}-"
+                          f"{100 * SIZE_WARN[1]:g} cm the hands can grasp", MeshImportWarning, stacklevel=2)
+        if hulls is not None:
+            hulls = [np.asarray(h + shift, dtype=np.float32) for h in hulls]
+            _check_collision_box(mesh, hulls, path, notes)
+        ps = pieces(mesh, labels, names)
+        if len(ps) > 1:
+            gaps = [p["gap_m"] for p in ps[1:] if p["gap_m"] is not None]
+            msg = (f"{path}: the object falls apart into {len(ps)} disconnected pieces (the largest measured gap to the "
+                   f"rest {1000 * max(gaps, default=0.0):.2f} mm)")
+            if not allow_pieces:
+                raise ValueError(msg + "; import it with --allow-pieces to keep them as one rigid object")
+            notes.append(msg)
+            warnings.warn(msg + " (imported anyway: --allow-pieces)", MeshImportWarning, stacklevel=2)
+        dens, dens_source = resolve_density(category, density, mass, float(mesh.volume))
+        if density is not None and density_source:
+            dens_source = density_source
+        total = dens * float(mesh.volume)
+        msg = check_mass_for_size(total, mesh.extents, str(path))
+        if msg:
+            notes.append(msg)
+            warnings.warn(msg, MeshImportWarning, stacklevel=2)
+        meta = {
+            "object_id": oid, "category": category, "part_names": names, "density": dens,
+            "density_source": dens_source, "mass_kg": total, "source": "mjcf", "source_path": str(path.resolve()),
+            "units": "m", "scale": float(scale), "up": "z", "n_faces": int(len(mesh.faces)),
+            "volume_m3": float(mesh.volume), "extents_m": [float(x) for x in mesh.extents], "pieces": ps,
+            "repairs": notes, "collision": {"method": "mjcf" if hulls is not None else "coacd",
+                                            "source": info["collision_source"],
+                                            "pieces": None if hulls is None else len(hulls)},
+            **(extra_meta or {}),
+        }
+        write_library_object(root, oid, mesh, labels, meta, hulls=hulls)
+        load_asset.cache_clear()  # this process must not go on with a replaced entry's old geometry
     return oid
 
 

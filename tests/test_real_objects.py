@@ -94,6 +94,13 @@ def test_fixture_cli_and_errors(tmp_path, capsys):
     assert "parts cup, handle" in capsys.readouterr().out
     assert run(main, [str(path), "--category", "mug", "--id", "cli_mug"]) == 2  # exists: one line, exit 2
     assert "already exists" in capsys.readouterr().err
+    from dataset_tools.import_mesh import entry_lock
+    from mg_env.objects.library import library_root
+
+    with entry_lock(library_root(), "busy_mug"):  # another import of busy_mug is under way: one line, no entry
+        assert run(main, [str(path), "--category", "mug", "--id", "busy_mug"]) == 2
+    assert "busy_mug is being imported by another process (pid" in capsys.readouterr().err
+    assert not (library_root() / "busy_mug").exists()
     bad = tmp_path / "bad.xml"
     bad.write_text(path.read_text().replace('type="box"', 'type="plane"'))
     assert run(main, [str(bad), "--category", "mug", "--id", "bad_mug"]) == 2
