@@ -125,13 +125,13 @@ def rejudge(src: str | Path, dst: str | Path, objects: list[str] | None = None, 
     stats = []
     if workers > 1:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
         import os
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
-            for f in as_completed([ex.submit(rejudge_shard, str(src), str(dst), o, h, robust_k, cross_check) for o, h in pairs]):
+            futures = [ex.submit(rejudge_shard, str(src), str(dst), o, h, robust_k, cross_check) for o, h in pairs]
+            for f in as_completed(futures):
                 stats.append(f.result())
                 bar.update(1)
     else:
