@@ -23,6 +23,10 @@ class GraspLLMConfig:
     scale_token: bool = True  # ablation flag: <scale> token carrying the cloud's normalisation factor
     bin_tokens: bool = True  # ablation flag: False writes the bins as decimal text ("12 305 7") in the base
     # vocabulary, the paper's "w/o grasp bin token" (no bin tokens are added then)
+    contact_tokens: bool = False  # issue 25 item 1 (DextER-style contact reasoning, beyond the paper): each answer
+    # grasp writes, after <hand:X>, one entry per finger of the hand (<finger:f> forced, then <point:i> = the point
+    # token it touches or <point:none>) before its bins; False (default, and every checkpoint trained before the
+    # switch: its config.json has no such key) is the paper's sequence
     adaptor_hidden: int = 0  # 0 = the LLM width (LLaVA-1.5's 2-layer MLP projector)
     parallel_dim: int = 64  # width of the one-pass decoder's per-dimension queries / bin codes
     lora_rank: int = 16  # LoRA on all attention + MLP projections in stage 2 (0 = no LoRA: adaptor only)

@@ -90,6 +90,11 @@ class PointEncoder(nn.Module):
             scale = pts.norm(dim=-1).amax(-1)
         return pts / scale.reshape(-1, 1, 1).clamp_min(1e-6)
 
+    def centre_index(self, xyz: torch.Tensor) -> torch.Tensor:
+        """Indices (B, n_groups) into the normalised points xyz (B, N, 3) of the point tokens' centres, in
+        token order: the same FPS as `forward` (deterministic), so token i is the group around xyz[idx[i]]."""
+        return farthest_point_sample(xyz, self.cfg.n_groups)
+
     def encode_groups(self, centres: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:
         x = self.embed(patches) + self.pos(centres)
         return self.norm(self.blocks(x))

@@ -7,6 +7,10 @@ Two decoders, both always valid (exactly the hand's number of bins, each in [0, 
   (with `bin_tokens=False`, to digits and spaces that spell exactly D numbers below n_bins);
 - `decode="parallel"` (beyond the paper): ONE forward pass of the prompt; a head on the hidden state at
   the hand token predicts every dimension's bin at once (trained jointly, `parallel_weight`).
+With contact tokens (`contact_tokens=True`) both first write one contact entry per finger of the hand
+(its `<finger:f>` forced, then one of the G + 1 contact tokens: a point token's index or none, or the
+entry a user gave: `contacts={"thumb": 12}`), then the bins; the one-pass head reads the hidden state at
+the last contact entry.
 """
 from __future__ import annotations
 
@@ -24,11 +28,11 @@ from mg_env.hands import get_hand
 
 from ..base import CHECKPOINT_DIR
 from .config import GraspLLMConfig
-from .data import IGNORE, POINT_SLOT, Formatter
+from .data import IGNORE, NO_CONTACT, POINT_SLOT, Formatter, ObjectCloud, contact_targets, object_cloud
 from .encoder import EncoderConfig, PointEncoder
 from .llm import add_lora, load_llm
 from .pretrain import load_encoder, save_encoder
-from .tokens import GraspBinner, Vocab
+from .tokens import GraspBinner, Vocab, hand_fingers
 
 def repo_path(p: str) -> Path:
     """A config path as given; "agents/checkpoints/..." (how configs name the shipped encoder) is found
@@ -53,7 +57,8 @@ class GraspLLM(nn.Module):
         self.llm, self.tok = llm if llm is not None else load_llm(cfg.llm, cfg.n_layers, cfg.seed, cfg.n_last)
         self.binner = GraspBinner(bounds, cfg.n_bins)
         base_vocab = self.llm.get_input_embeddings().weight.shape[0]
-        self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins if cfg.bin_tokens else 0)
+        self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins if cfg.bin_tokens else 0,
+                           encoder.cfg.n_groups if cfg.contact_tokens else 0)
         self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token,
                              cfg.bin_tokens)
         if not cfg.bin_tokens:
@@ -119,7 +124,17 @@ class GraspLLM(nn.Module):
         return torch.cat([self.llm.get_output_embeddings().weight, self.new_emb.weight])
 
     def bin_logits(self, h: torch.Tensor) -> torch.Tensor:
-        return h @ self.new_emb.weight[self.vocab.bin0 - self.vocab.base_vocab:].T
+        b0 = self.vocab.bin0 - self.vocab.base_vocab
+        return h @ self.new_emb.weight[b0:b0 + self.vocab.n_bins].T
+
+    def contact_logits(self, h: torch.Tensor) -> torch.Tensor:
+        """(..., H) -> (..., G + 1): class 0 = <point:none>, class i + 1 = point token i."""
+        c0 = self.vocab.point0 - self.vocab.base_vocab
+        return h @ self.new_emb.weight[c0:c0 + self.vocab.n_contact].T
+
+    def new_tokens(self, ids: list[int]) -> torch.Tensor:
+        """Input embeddings (1, n, H) of special tokens (not <scale>, whose embedding needs the cloud)."""
+        return self.new_emb(torch.tensor([[i - self.vocab.base_vocab for i in ids]]))
 
     def parallel_logits(self, h: torch.Tensor, hand: str) -> torch.Tensor:
         """h (B, H) -> (B, D, n_bins) for `hand`."""
@@ -133,11 +148,12 @@ class GraspLLM(nn.Module):
         x = self.embed(batch["ids"], batch["points"], batch["scales"])
         h, _ = self.hidden(x, batch["mask"])
         lab = batch["labels"]
-        # Bin positions are scored over the bin tokens only, as the constrained decoder reads them;
-        # text positions (incl. the hand token) over the whole vocabulary. Only labelled positions pay
-        # the vocabulary projection.
-        is_bin = lab >= self.vocab.bin0
-        txt = (lab != IGNORE) & ~is_bin
+        # Bin positions are scored over the bin tokens only, contact positions over the contact tokens
+        # only, as the constrained decoder reads them; text positions (incl. the hand token) over the whole
+        # vocabulary. Only labelled positions pay the vocabulary projection.
+        is_bin = self.vocab.is_bin(lab)
+        is_con = self.vocab.is_contact(lab) if self.vocab.n_points else torch.zeros_like(is_bin)
+        txt = (lab != IGNORE) & ~is_bin & ~is_con
         terms = []
         if txt.any():
             terms.append(F.cross_entropy(h[txt] @ self.out_weight().T, lab[txt], reduction="sum"))
@@ -147,7 +163,13 @@ class GraspLLM(nn.Module):
             target = lab[is_bin] - self.vocab.bin0
             terms.append(F.cross_entropy(bl, target, reduction="sum"))
             stats["bin_acc"] = float((bl.argmax(-1) == target).float().mean())
-        ce = torch.stack(terms).sum() / max(int(txt.sum() + is_bin.sum()), 1)
+        if is_con.any():
+            cl = self.contact_logits(h[is_con])
+            target = lab[is_con] - self.vocab.point0
+            terms.append(F.cross_entropy(cl, target, reduction="sum"))
+            stats["contact_acc"] = float((cl.argmax(-1) == target).float().mean())
+            stats["contact_n"] = int(is_con.sum())
+        ce = torch.stack(terms).sum() / max(int(txt.sum() + is_bin.sum() + is_con.sum()), 1)
         stats["ce"] = ce.item()
         par = torch.zeros(())
         if batch["queries"] and self.cfg.parallel_weight > 0:
@@ -169,24 +191,91 @@ class GraspLLM(nn.Module):
                             [float(pts[0].norm(dim=-1).max())], dtype=torch.float32)
         return self.encoder(self.encoder.prepare(pts, s)), s
 
+    def object_cloud(self, points, scale=None) -> ObjectCloud:
+        """The encoder's input points and its point tokens' centres (object frame): what contact entries index."""
+        return object_cloud(self.encoder, points, scale)
+
+    def steer(self, hand: str, contacts: dict | None, cloud: ObjectCloud | None = None) -> list[int | None]:
+        """A user's contacts {finger: point-token index | "none" | (x, y, z) object-frame point (m)} -> the
+        forced entry per finger of the hand (HandSpec order), None where the model decides."""
+        fingers = hand_fingers(hand)
+        out: list[int | None] = [None] * len(fingers)
+        if not contacts:
+            return out
+        if not self.vocab.n_points:
+            raise ValueError("contacts: this model has no contact tokens (trained with contact_tokens=false)")
+        if not isinstance(contacts, dict):
+            raise ValueError(f"contacts must be a dict {{finger: index | 'none' | (x, y, z)}}, got {contacts!r}")
+        G = self.vocab.n_points
+        for f, c in contacts.items():
+            if f not in fingers:
+                raise ValueError(f"contacts: {f!r} is not a finger of the {hand}; its fingers: {fingers}")
+            if isinstance(c, str) and c == "none":
+                v = NO_CONTACT
+            elif isinstance(c, (int, np.integer)) and not isinstance(c, bool) and 0 <= c < G:
+                v = int(c)
+            elif not isinstance(c, (str, bool, int, np.integer)) and np.asarray(c).shape == (3,) and \
+                    np.isfinite(np.asarray(c, np.float64)).all():
+                if cloud is None:
+                    raise ValueError(f"contacts[{f!r}]: a point needs the object's cloud to find its point token")
+                v = cloud.nearest_centre(c)
+            else:
+                raise ValueError(f"contacts[{f!r}] must be a point-token index in [0, {G - 1}], 'none', or an "
+                                 f"(x, y, z) object-frame point in m; got {c!r}")
+            out[fingers.index(f)] = v
+        return out
+
     @torch.no_grad()
-    def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
-                    decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None) -> np.ndarray:
-        """Bins (D,) of one grasp for `hand`: always D integers in [0, n_bins)."""
+    def decode_grasp(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
+                     decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,
+                     contacts: list[int | None] | None = None) -> tuple[list[int], np.ndarray]:
+        """(contact entries: one per finger of the hand, NO_CONTACT or a point-token index, [] without
+        contact tokens; bins (D,): always D integers in [0, n_bins)). `contacts`: forced entries per finger
+        (`steer`), None = the model's choice."""
         from transformers import DynamicCache
 
         hand = get_hand(hand).name
         D = self.binner.dim(hand)
+        if decode not in ("ar", "parallel"):
+            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
         ids = torch.tensor([self.fmt.grasp_prompt(question, hand)])
         x = self.embed(ids, tokens, scale)
-        if decode == "parallel":
+        entries: list[int] = []
+        if decode == "parallel" and not self.vocab.n_points:
             h, _ = self.hidden(x)
+        else:
+            h, cache = self.hidden(x, cache=DynamicCache())
+            if self.vocab.n_points:
+                entries, h, cache = self._ar_contacts([], cache, hand, contacts, temperature, generator)
+        if decode == "parallel":
             lg = self.parallel_logits(h[:, -1], hand)[0]
-            return self._pick(lg, temperature, generator).numpy()
-        if decode != "ar":
-            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
-        h, cache = self.hidden(x, cache=DynamicCache())
-        return np.array(self._ar_bins(h, cache, D, temperature, generator)[0], dtype=np.int64)
+            return entries, self._pick(lg, temperature, generator).numpy()
+        return entries, np.array(self._ar_bins(h, cache, D, temperature, generator)[0], dtype=np.int64)
+
+    def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
+                    decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,
+                    contacts: list[int | None] | None = None) -> np.ndarray:
+        """Bins (D,) of one grasp for `hand` (`decode_grasp` without its contact entries)."""
+        return self.decode_grasp(tokens, scale, question, hand, decode, temperature, generator, contacts)[1]
+
+    def _ar_contacts(self, pending: list[int], cache, hand: str, forced, temperature: float = 0.0,
+                     generator=None) -> tuple[list[int], torch.Tensor, object]:
+        """One contact entry per finger of `hand`: `pending` special tokens (e.g. the hand token) are fed
+        first, then per finger its forced <finger:f> and the entry, picked over the G + 1 contact tokens
+        (or the forced one). Returns (entries, hidden states after the last entry, cache)."""
+        fingers = hand_fingers(hand)
+        forced = forced if forced is not None else [None] * len(fingers)
+        if len(forced) != len(fingers):
+            raise ValueError(f"{hand}: {len(forced)} forced contact entries for its {len(fingers)} fingers")
+        out = []
+        for f, c in zip(fingers, forced):
+            h, cache = self.hidden(self.new_tokens(pending + [self.vocab.finger(f)]), cache=cache)
+            if c is None:
+                c = int(self._pick(self.contact_logits(h[:, -1]), temperature, generator)[0]) - 1
+            out.append(int(c))
+            pending = [self.vocab.contact(int(c))]
+        h, cache = self.hidden(self.new_tokens(pending), cache=cache)
+        return out, h, cache
 
     def _ar_bins(self, h, cache, D: int, temperature: float = 0.0, generator=None) -> tuple[list[int], torch.Tensor, object]:
         """D bins decoded after the hidden states h (1, T, H): (bins, last hidden states, cache)."""
@@ -234,8 +323,24 @@ class GraspLLM(nn.Module):
         return torch.multinomial(F.softmax(logits / temperature, -1), 1, generator=generator)[..., 0]
 
     def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
+        return self.grasp_with_contacts(points, scale, question, hand, decode, **kw)[0]
+
+    def grasp_with_contacts(self, points, scale, question: str, hand: str, decode: str = "ar",
+                            contacts: dict | None = None, **kw) -> tuple[np.ndarray, dict[str, int | None]]:
+        """(grasp vector, {finger: point-token index or None (touches nothing)}; {} without contact tokens).
+        `contacts`: the user's steering, as `steer` takes it; the other fingers are the model's."""
+        hand = get_hand(hand).name
         tokens, s = self.point_tokens(points, scale)
-        return self.binner.decode(get_hand(hand).name, self.decode_bins(tokens, s, question, hand, decode, **kw))
+        cloud = self.object_cloud(points, scale) if contacts and self.vocab.n_points else None
+        entries, bins = self.decode_grasp(tokens, s, question, hand, decode, contacts=self.steer(hand, contacts, cloud), **kw)
+        named = {f: (None if c == NO_CONTACT else c) for f, c in zip(hand_fingers(hand), entries)}
+        return self.binner.decode(hand, bins), named
+
+    def contact_regions(self, cloud: ObjectCloud, contacts: dict[str, int | None]) -> dict[str, np.ndarray]:
+        """{finger: (k, 3) cloud points of the point token it touches} for the touching fingers: the
+        group_size points nearest the token's centre (its kNN group), the regions `agents.fitting.fit_grasps`
+        takes as `targets`."""
+        return {f: cloud.region(c, self.encoder.cfg.group_size) for f, c in contacts.items() if c is not None}
 
     @torch.no_grad()
     def chat(self, points, scale, turns: list[str], max_new: int = 96) -> tuple[str, list[tuple[str, np.ndarray]]]:
@@ -243,19 +348,23 @@ class GraspLLM(nn.Module):
 
         `turns` alternates human, assistant, ..., human; earlier assistant turns are given in the dataset's
         text form (grasps as `<hand:h> <grasp>v1 ... vN</grasp>`). Greedy text; after a hand token the
-        decoder is constrained to exactly that hand's number of bins. Returns (answer text in the same
-        form, [(hand, grasp vector)])."""
+        decoder is constrained to exactly that hand's number of bins (with contact tokens: first one contact
+        entry per finger, written as a `<contacts>` block; a history grasp without that block gets the
+        entries its geometry gives on the observed cloud, `contact_targets`). Returns (answer text in the
+        same form, [(hand, grasp vector)])."""
         from transformers import DynamicCache
 
         if len(turns) % 2 != 1:
             raise ValueError("turns must alternate human, assistant, ..., and end with a human turn")
         tokens, s = self.point_tokens(points, scale)
+        cloud = self.object_cloud(points, scale) if self.vocab.n_points else None
+        geometric = (lambda hand, v: contact_targets(hand, v, cloud)) if cloud is not None else None
         ids = []
         for t in range(0, len(turns) - 1, 2):
-            ids += self.fmt.user_turn(turns[t], first=(t == 0)) + self.fmt.answer_ids(turns[t + 1])
+            ids += self.fmt.user_turn(turns[t], first=(t == 0)) + self.fmt.answer_ids(turns[t + 1], geometric)
         ids += self.fmt.user_turn(turns[-1], first=not ids)
         end = self.fmt.text("<|im_end|>")[-1]
-        V0, bin0 = self.vocab.base_vocab, self.vocab.bin0
+        V0, bin0 = self.vocab.base_vocab, self.vocab.bin0  # bin0 on: bins and contact entries, only inside a grasp
         hand_ids = {self.vocab.hand(h): h for h in self.binner.hands}
         cache = DynamicCache()
         h, cache = self.hidden(self.embed(torch.tensor([ids]), tokens, s), cache=cache)
@@ -270,10 +379,14 @@ class GraspLLM(nn.Module):
             seq = [nxt]
             if nxt in hand_ids:
                 hand = hand_ids[nxt]
-                h, cache = self.hidden(self.new_emb(torch.tensor([[nxt - V0]])), cache=cache)
+                entries = None
+                if self.vocab.n_points:
+                    entries, h, cache = self._ar_contacts([nxt], cache, hand, None)
+                else:
+                    h, cache = self.hidden(self.new_tokens([nxt]), cache=cache)
                 bins, h, cache = self._ar_bins(h, cache, self.binner.dim(hand))
                 grasps.append((hand, self.binner.decode(hand, bins)))
-                out.append(("grasp", hand, grasps[-1][1]))
+                out.append(("grasp", hand, grasps[-1][1], entries))
                 continue
             out.append(("tok", nxt))
             h, cache = self.hidden(self.embed(torch.tensor([seq]), tokens, s), cache=cache)

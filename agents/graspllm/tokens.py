@@ -3,6 +3,10 @@
 Special tokens (appended after the base vocabulary, ids >= `base_vocab`): one per hand
 (`<hand:allegro>`...), the scale token `<scale>` (its embedding is computed from the cloud's
 normalisation factor), and `n_bins` grasp-bin tokens `<bin_0>`..`<bin_{N-1}>` shared by all dimensions.
+With contact tokens (`contact_tokens=True`, issue 25) they are followed by one `<finger:f>` per finger
+name of the hands (forced by the decoder, never predicted), `<point:none>` and `<point:0>`..`<point:{G-1}>`,
+one per point token (the encoder's FPS groups): where a finger touches the object. Appended last, so
+the ids of a model without them are unchanged.
 
 Discretisation per hand and per dimension with the train split's bounds (bounds.json):
 W = (U - L) / N, B = floor((p - L) / W) clipped to [0, N-1], decoded to the bin centre L + (B + 0.5) W,
@@ -13,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mg_env.hands import get_hand
+from mg_env.hands import FINGERS, get_hand
 
 MIN_WIDTH = 1e-4  # a dimension that never varies in the train split still gets a (tiny) range
 
@@ -67,13 +71,30 @@ class GraspBinner:
                 "bounds": {h: {"lower": lo.tolist(), "upper": hi.tolist()} for h, (lo, hi) in self.bounds.items()}}
 
 
-class Vocab:
-    """Ids of the special tokens, placed right after a base vocabulary of size `base_vocab`."""
+FINGER_ORDER = (*FINGERS, "left", "right")  # every finger name a HandSpec may use (spec.py checks it)
 
-    def __init__(self, base_vocab: int, hands: list[str], n_bins: int):
+
+def hand_fingers(hand: str) -> list[str]:
+    """The hand's fingers in HandSpec order: the order of a grasp's contact entries."""
+    return list(get_hand(hand).fingers)
+
+
+class Vocab:
+    """Ids of the special tokens, placed right after a base vocabulary of size `base_vocab`.
+    `n_points` > 0 adds the contact tokens: a `<finger:f>` per finger of `hands`, `<point:none>`, and
+    `<point:i>` for each of the n_points point tokens."""
+
+    def __init__(self, base_vocab: int, hands: list[str], n_bins: int, n_points: int = 0):
         self.base_vocab, self.hands, self.n_bins = base_vocab, list(hands), n_bins
         self.names = [f"<hand:{h}>" for h in self.hands] + ["<scale>"] + [f"<bin_{i}>" for i in range(n_bins)]
         self.bin0 = base_vocab + len(self.hands) + 1
+        self.n_points = n_points
+        used = {f for h in self.hands for f in hand_fingers(h)} if n_points else set()
+        self.fingers = [f for f in FINGER_ORDER if f in used]
+        self.finger0 = self.bin0 + n_bins
+        self.point0 = self.finger0 + len(self.fingers)  # <point:none>; <point:i> is point0 + 1 + i
+        if n_points:
+            self.names += [f"<finger:{f}>" for f in self.fingers] + ["<point:none>"] + [f"<point:{i}>" for i in range(n_points)]
 
     def __len__(self) -> int:
         return len(self.names)
@@ -91,6 +112,32 @@ class Vocab:
 
     def bin(self, b: int) -> int:
         return self.bin0 + int(b)
+
+    def is_bin(self, ids):
+        """Elementwise: is the id a bin token (an array / tensor of ids in, booleans out)."""
+        return (ids >= self.bin0) & (ids < self.bin0 + self.n_bins)
+
+    def finger(self, f: str) -> int:
+        if f not in self.fingers:
+            raise ValueError(f"no contact token for finger {f!r}; the model's fingers: {self.fingers}")
+        return self.finger0 + self.fingers.index(f)
+
+    def is_finger(self, ids):
+        return (ids >= self.finger0) & (ids < self.point0)
+
+    @property
+    def n_contact(self) -> int:
+        """Contact choices per finger: "none" + one per point token (0 without contact tokens)."""
+        return self.n_points + 1 if self.n_points else 0
+
+    def contact(self, c: int) -> int:
+        """Id of a contact entry: c = -1 for <point:none>, else the point-token index."""
+        if not -1 <= c < self.n_points:
+            raise ValueError(f"contact must be -1 (none) or a point-token index in [0, {self.n_points - 1}], got {c}")
+        return self.point0 + 1 + int(c)
+
+    def is_contact(self, ids):
+        return (ids >= self.point0) & (ids < self.point0 + self.n_contact)
 
 
 class ByteTokenizer:

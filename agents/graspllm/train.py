@@ -28,7 +28,7 @@ from mg_env.cli import Parser, about, make_folder, run
 
 from ..base import parse_agent_args
 from .config import CONFIGS, get_config
-from .data import collate, encode_objects
+from .data import NO_CONTACT, collate, dataset_contacts, encode_objects
 from .model import GraspLLM
 
 
@@ -51,10 +51,20 @@ def build_sets(model: GraspLLM, ds, hands: list[str] | None) -> dict:
     ok = lambda c: c.id in split and (hands is None or set(c.hands) <= set(hands))
     train = [c for c in ds.conversations if ok(c) and split[c.id] == "train"]
     val = [c for c in ds.conversations if ok(c) and split[c.id] == "val"]
-    seq = lambda cs: [model.fmt.conversation(c, vectors, cfg.max_len) for c in cs]
-    return {"stage1": seq(pick([c for c in train if c.type == "single"], cfg.stage1_max_conversations, rng)),
-            "stage2": seq(pick(train, cfg.stage2_max_conversations, rng)),
-            "val": seq(pick(val, cfg.val_conversations, rng))}
+    chosen = {"stage1": pick([c for c in train if c.type == "single"], cfg.stage1_max_conversations, rng),
+              "stage2": pick(train, cfg.stage2_max_conversations, rng), "val": pick(val, cfg.val_conversations, rng)}
+    contacts = None
+    if model.vocab.n_points:  # contact tokens: the targets of the grasps these conversations carry
+        contacts = dataset_contacts(model.encoder, ds, {g for cs in chosen.values() for c in cs for g in c.grasp_ids})
+    return {k: [model.fmt.conversation(c, vectors, cfg.max_len, contacts) for c in cs] for k, cs in chosen.items()}
+
+
+def contact_stats(seqs: list, vocab) -> dict:
+    """How the contact entries of training sequences are spread: touching fraction, distinct tokens used."""
+    entries = [t - vocab.point0 - 1 for s in seqs for t in s.ids if vocab.is_contact(t)]
+    touching = [e for e in entries if e != NO_CONTACT]
+    return {"entries": len(entries), "touching_fraction": len(touching) / max(len(entries), 1),
+            "distinct_point_tokens": len(set(touching))}
 
 
 @torch.no_grad()
@@ -63,7 +73,7 @@ def evaluate(model: GraspLLM, seqs: list, cache: dict, bs: int) -> dict:
     if not seqs:
         return {}
     model.eval()
-    tot = {"ce": 0.0, "bin_acc": 0.0, "n": 0, "par_hits": 0, "par_n": 0}
+    tot = {"ce": 0.0, "bin_acc": 0.0, "n": 0, "par_hits": 0, "par_n": 0, "con_hits": 0.0, "con_n": 0}
     for i in range(0, len(seqs), bs):
         _, st = model.loss(collate(seqs[i:i + bs], cache))
         k = len(seqs[i:i + bs])
@@ -72,8 +82,13 @@ def evaluate(model: GraspLLM, seqs: list, cache: dict, bs: int) -> dict:
         tot["n"] += k
         tot["par_hits"] += st.get("par_hits", 0)
         tot["par_n"] += st.get("par_n", 0)
-    return {"val_ce": tot["ce"] / tot["n"], "val_bin_acc": tot["bin_acc"] / tot["n"],
-            "val_parallel_bin_acc": tot["par_hits"] / max(tot["par_n"], 1), "val_conversations": tot["n"]}
+        tot["con_hits"] += st.get("contact_acc", 0.0) * st.get("contact_n", 0)
+        tot["con_n"] += st.get("contact_n", 0)
+    out = {"val_ce": tot["ce"] / tot["n"], "val_bin_acc": tot["bin_acc"] / tot["n"],
+           "val_parallel_bin_acc": tot["par_hits"] / max(tot["par_n"], 1), "val_conversations": tot["n"]}
+    if tot["con_n"]:  # contact tokens: teacher-forced accuracy of the contact entries
+        out["val_contact_acc"] = tot["con_hits"] / tot["con_n"]
+    return out
 
 
 def run_stage(model, name, seqs, params, lr, epochs, minutes, max_steps, cache, state, out: Path) -> dict:
@@ -184,6 +199,9 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
         torch.save(cache, cache_path)
     n_tok = {k: sum(len(s.ids) for s in v) for k, v in sets.items()}
     print(f"data: {', '.join(f'{k} {len(v)} conversations / {n_tok[k]} tokens' for k, v in sets.items())}")
+    contacts = {k: contact_stats(v, model.vocab) for k, v in sets.items()} if model.vocab.n_points else None
+    if contacts:
+        print(f"contact entries: {contacts}")
     if cfg.stage1:
         run_stage(model, "stage1", sets["stage1"], model.head_params(), cfg.stage1_lr, cfg.stage1_epochs,
                   cfg.stage1_minutes, cfg.stage1_max_steps, cache, state, out)
@@ -193,6 +211,7 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
     summary = {"config_name": config, "data": str(data), "hands": hands or sorted(bounds),
                "data_size": {k: {"conversations": len(v), "tokens": n_tok[k]} for k, v in sets.items()},
                "train_grasps": len([g for g in ds.grasps if g.split == "train" and (hands is None or g.hand in hands)]),
+               **({"contact_entries": contacts} if contacts else {}),
                **{k: {kk: vv for kk, vv in v.items() if kk not in ("opt", "sched")}
                   for k, v in state.items() if k.startswith("stage")}}
     model.save(out, extra={"summary": summary})
