@@ -251,3 +251,239 @@ def test_ablations_train_each_flag_with_one_budget_and_score_it(tmp_path):
     assert cfg["bin_tokens"] is False and cfg["stage2_max_steps"] == 3
     md = (tmp_path / "ablations.md").read_text()
     assert "| no_bin_tokens | bin_tokens=false |" in md and "n/a (text)" in md
+
+
+# --- contact tokens (issue 25 item 1) ----------------------------------------------------------------
+from agents.graspllm.data import NO_CONTACT, contact_targets, dataset_contacts, object_clouds  # noqa: E402
+from agents.graspllm.tokens import hand_fingers  # noqa: E402
+
+TINY_CONTACTS = {"contact_tokens": True}
+
+
+@pytest.fixture(scope="module")
+def untrained_contacts(ds):
+    return GraspLLM(get_config("tiny", **TINY_CONTACTS), ds.bounds)
+
+
+def grasp_tail(m, question: str, hand: str, entries: list[int], bins) -> tuple[list[int], int]:
+    """The ids a contact-token model decodes for one grasp (prompt + contact block + bins), and the prompt's length."""
+    prompt = m.fmt.grasp_prompt(question, hand)
+    return prompt + m.fmt.contact_ids(hand, entries) + [m.vocab.bin(b) for b in bins], len(prompt)
+
+
+@pytest.mark.parametrize("decode", ["ar", "parallel"])
+def test_contact_decoder_writes_one_entry_per_finger_then_d_bins(untrained_contacts, decode):
+    """Every hand, temperatures 0 / 1 / 5, even untrained: exactly one valid entry per finger of the hand
+    (a point-token index or none), then exactly D in-range bins; the sequence is the training layout."""
+    m = untrained_contacts
+    G = m.encoder.cfg.n_groups
+    obs = obs_of("cube_6cm", "allegro")
+    tokens, s = m.point_tokens(obs["points"], obs["scale"])
+    gen = torch.Generator().manual_seed(0)
+    seen = set()
+    for hand in HANDS:
+        fingers = hand_fingers(hand)
+        for temp in (0.0, 1.0, 5.0):
+            for _ in range(3):
+                entries, b = m.decode_grasp(tokens, s, "Grasp it.", hand, decode, temperature=temp, generator=gen)
+                assert len(entries) == len(fingers) and all(NO_CONTACT <= e < G for e in entries)
+                assert b.dtype == np.int64 and b.shape == (get_hand(hand).grasp_dim,)
+                assert b.min() >= 0 and b.max() < m.cfg.n_bins
+                Grasp.from_vector(hand, m.binner.decode(hand, b)).validated()
+                ids, P = grasp_tail(m, "Grasp it.", hand, entries, b)
+                block = ids[P:P + 2 * len(fingers)]
+                assert block[0::2] == [m.vocab.finger(f) for f in fingers]  # each finger once, in HandSpec order
+                assert all(m.vocab.is_contact(t) for t in block[1::2])
+                seen.update(entries)
+    assert len(seen) > 3  # sampling reaches several entries, not one fixed answer
+
+
+def test_contact_decoder_with_cache_matches_full_forward(untrained_contacts):
+    """Greedy decoding with the KV cache picks, at each entry and each bin, the argmax over the contact
+    tokens / bin tokens of one full forward pass of the decoded sequence."""
+    m = untrained_contacts
+    obs = obs_of("cube_6cm", "shadow")
+    tokens, s = m.point_tokens(obs["points"], obs["scale"])
+    entries, bins = m.decode_grasp(tokens, s, "Grasp it.", "shadow", "ar")
+    ids, P = grasp_tail(m, "Grasp it.", "shadow", entries, bins)
+    K = len(entries)
+    with torch.no_grad():
+        h, _ = m.hidden(m.embed(torch.tensor([ids]), tokens, s))
+    at_fingers = h[0, P:P + 2 * K:2]  # the hidden state at each <finger:f> predicts its entry
+    assert (m.contact_logits(at_fingers).argmax(-1) - 1).tolist() == entries
+    assert np.array_equal(m.bin_logits(h[0, P + 2 * K - 1:-1]).argmax(-1).numpy(), bins)
+    # the one-pass head reads the last entry's state
+    par = m.decode_bins(tokens, s, "Grasp it.", "shadow", "parallel")
+    assert np.array_equal(par, m.parallel_logits(h[0, P + 2 * K - 1][None], "shadow")[0].argmax(-1).numpy())
+
+
+def test_steering_by_given_contacts_is_obeyed(untrained_contacts):
+    """Given entries are written as given (an index, "none", or an object-frame point -> its nearest
+    token), at every temperature; the other fingers are the model's; bad steering is a clear error."""
+    m = untrained_contacts
+    G = m.encoder.cfg.n_groups
+    obs = obs_of("cube_6cm", "allegro")
+    cloud = m.object_cloud(obs["points"], obs["scale"])
+    gen = torch.Generator().manual_seed(1)
+    rng = np.random.default_rng(0)
+    agent = make_agent("graspllm", model=m, temperature=1.0)
+    for hand in HANDS:
+        fingers = hand_fingers(hand)
+        free = m.grasp_with_contacts(obs["points"], obs["scale"], "Grasp it.", hand)[1]
+        for temp in (0.0, 1.0, 5.0):
+            for trial in range(4):
+                chosen = rng.choice(fingers, size=rng.integers(1, len(fingers) + 1), replace=False)
+                want = {str(f): (int(rng.integers(G)) if trial % 2 else "none") for f in chosen}
+                got = m.grasp_with_contacts(obs["points"], obs["scale"], "Grasp it.", hand, contacts=want,
+                                            temperature=temp, generator=gen)[1]
+                assert set(got) == set(fingers)
+                for f, c in want.items():
+                    assert got[f] == (None if c == "none" else c)
+        target = cloud.centres[5] + 0.002  # a point 3.5 mm off token 5's centre
+        o = obs_of("cube_6cm", hand)
+        g = agent.act(o, contacts={fingers[0]: target.tolist()})
+        assert agent.last_contacts[fingers[0]] == cloud.nearest_centre(target) == 5
+        assert g.to_vector().shape == (get_hand(hand).grasp_dim,)
+        regions = agent.contact_regions(o)
+        assert set(regions) == {f for f, c in agent.last_contacts.items() if c is not None}
+        assert all(r.shape == (m.encoder.cfg.group_size, 3) for r in regions.values())
+        # greedy, unsteered fingers keep the model's choice when another finger's entry is given after them
+        last = fingers[-1]
+        steered = m.grasp_with_contacts(obs["points"], obs["scale"], "Grasp it.", hand, contacts={last: "none"})[1]
+        assert all(steered[f] == free[f] for f in fingers[:-1]) and steered[last] is None
+    pts, sc = obs["points"], obs["scale"]
+    with pytest.raises(ValueError, match="not a finger of the panda.*left"):
+        m.grasp_with_contacts(pts, sc, "x", "panda", contacts={"thumb": 1})
+    with pytest.raises(ValueError, match=r"point-token index in \[0, 15\]"):
+        m.grasp_with_contacts(pts, sc, "x", "allegro", contacts={"thumb": G})
+    with pytest.raises(ValueError, match="contacts\\['thumb'\\]"):
+        m.grasp_with_contacts(pts, sc, "x", "allegro", contacts={"thumb": "tip"})
+    with pytest.raises(ValueError, match="no contact tokens"):
+        GraspLLM(get_config("tiny"), m.binner.to_dict()["bounds"]).grasp_with_contacts(pts, sc, "x", "allegro",
+                                                                                       contacts={"thumb": 1})
+
+
+def test_contact_targets_follow_the_dataset_contacts_of_the_closed_hand(ds, untrained_contacts):
+    """Targets: "none" exactly for the fingers the row does not list as touching; a touching finger's entry
+    is a token near the closed hand's finger; sequences carry the block, fingers unlabelled, entries labelled."""
+    m = untrained_contacts
+    targets = dataset_contacts(m.encoder, ds, [g.grasp_id for g in ds.grasps])
+    clouds = object_clouds(m.encoder, {g.object_id for g in ds.grasps})
+    n_touch = 0
+    for g in ds.grasps:
+        t = targets[g.grasp_id]
+        spec = get_hand(g.hand)
+        closed = Grasp.from_vector(g.hand, g.closed_grasp)
+        poses = spec.link_poses(closed.to_matrix(), closed.joints)
+        from mg_env.hands.surface import hand_points
+        hp = hand_points(spec)
+        surface, names = hp.posed(poses), np.asarray(hp.link_names)[hp.link_index]
+        for f, c in zip(spec.fingers, t):
+            assert (c == NO_CONTACT) == (f not in g.contact_fingers), (g.grasp_id, f)
+            if c != NO_CONTACT:
+                n_touch += 1
+                d = np.linalg.norm(surface[np.isin(names, spec.fingers[f])][:, None] - clouds[g.object_id].centres[c], axis=-1)
+                assert d.min() < 0.03, (g.grasp_id, f, d.min())  # within a group's reach of the finger (16 groups, 6 cm objects)
+        # the geometric rule (no dataset row) on the same closed hand agrees on who touches for most fingers
+        geo = contact_targets(g.hand, g.closed_grasp, clouds[g.object_id])
+        assert sum((a == NO_CONTACT) == (b == NO_CONTACT) for a, b in zip(geo, t)) >= len(t) - 2
+    assert n_touch >= len(ds.grasps)
+    seq = build_sets(m, ds, None)["stage1"][0]
+    pos, hand, bins = seq.grasps[0]
+    K = len(hand_fingers(hand))
+    block = seq.ids[pos - 2 * K + 1:pos + 1]
+    assert block[0::2] == [m.vocab.finger(f) for f in hand_fingers(hand)]
+    assert all(seq.labels[pos - 2 * K + 1 + 2 * k] == IGNORE for k in range(K))  # forced: not targets
+    assert all(seq.labels[pos - 2 * K + 2 + 2 * k] == block[2 * k + 1] for k in range(K))
+    assert seq.ids[pos + 1:pos + 1 + len(bins)] == [m.vocab.bin(b) for b in bins]
+
+
+@pytest.fixture(scope="module")
+def trained_contacts(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("tiny_contacts")
+    summary = train("tiny", FIXTURE, str(out), overrides={"stage1_epochs": 3, "stage2_epochs": 6, **TINY_CONTACTS})
+    return out, summary
+
+
+def test_tiny_contact_config_trains_and_its_losses_fall(trained_contacts):
+    out, summary = trained_contacts
+    log = json.loads((out / "train_log.json").read_text())
+    s1 = [r for r in log if r["stage"] == "stage1"]
+    s2 = [r for r in log if r["stage"] == "stage2"]
+    loss = lambda rs: np.mean([r["loss"] for r in rs])
+    assert loss(s1[-3:]) < 0.9 * loss(s1[:3]) and loss(s2[-5:]) < 0.7 * loss(s1[:3])
+    acc = lambda rs: np.mean([r["contact_acc"] for r in rs])
+    assert acc(s2[-5:]) > acc(s1[:3]) + 0.15  # the entries are learned, not only the text (0.1 -> 0.4 here)
+    assert summary["contact_entries"]["stage2"]["entries"] > 0
+    assert 0 < summary["contact_entries"]["stage2"]["touching_fraction"] < 1
+    m = make_agent("graspllm", checkpoint=out).model
+    assert m.cfg.contact_tokens and m.vocab.n_points == m.encoder.cfg.n_groups
+    o = obs_of("mug_000", "shadow", "Grasp the mug.")
+    text, grasps = m.chat(o["points"], o["scale"], ["Grasp the mug."], max_new=40)
+    assert grasps and text.count("<contacts>") == len(grasps)  # every grasp it writes carries its entries
+    assert m.fmt.answer_ids(text).count(m.vocab.finger(hand_fingers(grasps[0][0])[0])) == len(grasps)
+    # a history in text form, with and without its <contacts> block, encodes to the training ids
+    conv = next(c for c in load_dataset(FIXTURE).conversations if c.type == "cross_hand")
+    ds = load_dataset(FIXTURE)
+    targets = dataset_contacts(m.encoder, ds, conv.grasp_ids)
+    seq = m.fmt.conversation(conv, {g.grasp_id: (g.hand, g.vector) for g in ds.grasps}, 10_000, targets)
+    u = m.fmt.user_turn(conv.conversations[0]["value"], True)
+    gid = conv.grasp_ids[0]
+    g = ds.grasp(gid)
+    block = f"<contacts>{m.fmt.contacts_text(g.hand, targets[gid])}</contacts> "
+    answer = conv.conversations[1]["value"].replace(f"<hand:{g.hand}> ", f"<hand:{g.hand}> {block}", 1)
+    assert seq.ids[:len(u)] == u and seq.ids[len(u):len(u) + len(m.fmt.answer_ids(answer))] == m.fmt.answer_ids(answer)
+    with pytest.raises(ValueError, match="needs the .* grasp's contacts"):
+        m.fmt.answer_ids(conv.conversations[1]["value"])
+    with pytest.raises(ValueError, match="bad entry 'palm:3'"):
+        m.fmt.answer_ids(answer.replace("<contacts>", "<contacts>palm:3 ", 1))
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_contact_training_resumes_to_the_same_state(tmp_path, monkeypatch):
+    """Killed mid-stage 2 and rerun, training ends bit-identical to an uninterrupted run (weights, losses)."""
+    import agents.graspllm.train as tr
+
+    torch.set_num_threads(1)
+    over = {"stage1_max_steps": 2, "stage2_max_steps": 4, "save_every": 2, **TINY_CONTACTS}
+    train("tiny", FIXTURE, str(tmp_path / "straight"), overrides=over)
+    real = tr.save_state
+
+    def save_then_die(model, state, out, opt, sched, name):
+        real(model, state, out, opt, sched, name)
+        if name == "stage2" and opt is not None:
+            raise Interrupted  # the state of stage 2 step 2 is on disk
+    monkeypatch.setattr(tr, "save_state", save_then_die)
+    with pytest.raises(Interrupted):
+        train("tiny", FIXTURE, str(tmp_path / "resumed"), overrides=over)
+    monkeypatch.setattr(tr, "save_state", real)
+    saved = torch.load(tmp_path / "resumed" / "state.pt", weights_only=False)["state"]
+    assert saved["stage2"]["step"] == 2 and not saved["stage2"]["done"]
+    train("tiny", FIXTURE, str(tmp_path / "resumed"), overrides=over)
+    from safetensors.torch import load_file
+
+    a, b = (load_file(str(tmp_path / d / "model.safetensors")) for d in ("straight", "resumed"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    la, lb = (json.loads((tmp_path / d / "train_log.json").read_text()) for d in ("straight", "resumed"))
+    assert [r["loss"] for r in la] == [r["loss"] for r in lb] and len(la) == 6
+
+
+def test_checkpoints_without_the_switch_load_as_the_paper_model(trained, tmp_path):
+    """A config.json written before contact tokens existed (no such key) loads with them off and decodes as before."""
+    import shutil
+
+    out, _ = trained
+    old = tmp_path / "old"
+    shutil.copytree(out, old, ignore=shutil.ignore_patterns("state.pt", "encoder_cache.pt"))
+    meta = json.loads((old / "config.json").read_text())
+    assert meta["config"].pop("contact_tokens") is False
+    (old / "config.json").write_text(json.dumps(meta))
+    a, b = make_agent("graspllm", checkpoint=out), make_agent("graspllm", checkpoint=old)
+    assert not b.model.cfg.contact_tokens and len(b.model.vocab) == len(a.model.vocab)
+    for hand in HANDS:
+        o = obs_of("cube_6cm", hand)
+        assert np.array_equal(a.act(o).to_vector(), b.act(o).to_vector()) and b.last_contacts == {}

@@ -4,6 +4,12 @@ Without a checkpoint it loads the committed CPU-recipe model (`agents.base.DEFAU
 the env's instruction, or "How do you grasp the {object} using the {hand}?" when it is empty (the
 object's category name comes from its id, as a user would name it). `temperature` > 0 samples bins
 (seeded per sample through `Agent.seed`), 0 is greedy.
+
+A checkpoint trained with contact tokens first writes, per finger, the point token it touches (or none);
+`agent.act(obs, contacts={"thumb": 12, "index": "none"})` fixes some of them (a point-token index, "none",
+or an (x, y, z) object-frame point, mapped to the nearest token) and the model fills the rest. After each
+`act`, `agent.last_contacts` holds {finger: point-token index or None}; `agent.contact_regions(obs)` gives the
+cloud points of those tokens ({finger: (k, 3)}, the targets `agents.fitting.fit_grasps` takes).
 """
 from __future__ import annotations
 
@@ -40,6 +46,7 @@ class GraspLLMAgent(Agent):
         self.hands = tuple(self.model.binner.hands)
         self.gen = torch.Generator().manual_seed(0)
         self._cpu, self._n = 0.0, 0
+        self.last_contacts: dict[str, int | None] = {}
 
     def seed(self, seed: int) -> None:
         super().seed(seed)
@@ -49,14 +56,20 @@ class GraspLLMAgent(Agent):
         text = str(obs.get("instruction") or "").strip()
         return text or f"How do you grasp the {object_name(obs.get('object', 'object'))} using the {get_hand(hand).title}?"
 
-    def act(self, obs: dict) -> Grasp:
+    def act(self, obs: dict, contacts: dict | None = None) -> Grasp:
+        """One grasp; `contacts` steers a contact-token model ({finger: index | "none" | (x, y, z)})."""
         hand = self.check_hand(hand_of(obs))
         c0 = time.process_time()
-        v = self.model.grasp_vector(obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode,
-                                    temperature=self.temperature, generator=self.gen)
+        v, self.last_contacts = self.model.grasp_with_contacts(
+            obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode, contacts=contacts,
+            temperature=self.temperature, generator=self.gen)
         self._cpu += time.process_time() - c0
         self._n += 1
         return Grasp.from_vector(hand, np.asarray(v))
+
+    def contact_regions(self, obs: dict) -> dict[str, np.ndarray]:
+        """{finger: (k, 3) object-frame cloud points} of the point tokens the last `act` on `obs` touched."""
+        return self.model.contact_regions(self.model.object_cloud(obs["points"], obs.get("scale")), self.last_contacts)
 
     def stats(self) -> dict:
         return {"decode": self.decode, "grasps": self._n, "cpu_s_per_grasp": self._cpu / max(self._n, 1)}
