@@ -76,6 +76,17 @@ class PhysicsConfig:
     load_max_drift: float = 0.02  # m the object may move relative to the hand under each load
     load_max_rotation: float = 0.35  # rad (20 deg) the object may turn relative to the hand under each load
     #                                 (DexGraspBench 15 deg, Get a Grip 45 deg)
+    # A load ends early once the object has settled in the hand: for load_calm_time it has moved slower than
+    # load_settle_speed and turned slower than load_settle_spin, and at those rates it could not reach
+    # load_max_drift / load_max_rotation by the end of load_time. The loads are ~70 % of a trial's steps and
+    # half of them settle within 0.1 s. On 540 recorded trials (the golden set and 240 v2 train grasps, every
+    # direction) this exit gave the full load's verdict in every direction (docs/physics.md, "Where a trial's
+    # time goes"). load_settle_speed = 0 turns the exit off (the full load_time, as before).
+    load_settle_speed: float = 0.003  # m/s: 3 mm/s, i.e. at most 0.7 mm more drift in the rest of a load
+    load_settle_spin: float = 0.21  # rad/s (12 deg/s): at most 3 deg more turn in the rest of a load
+    load_settle_time: float = 0.05  # s: no load ends before this (the object starts at rest: not yet loaded)
+    load_calm_time: float = 0.03  # s (2 control periods at 60 Hz) of slow motion in a row: one calm period
+    #                              can be a turning point of an oscillation
 
     # --- protocol "lift" (legacy, NOT default: an open palm carrying the object passes it) ---
     lift_height: float = 0.20  # m
@@ -144,7 +155,8 @@ _MIN = {
     "friction": (0.0, True), "restitution": (0.0, True), "rest_offset": (0.0, True), "touch_distance": (0.0, True),
     "max_initial_penetration": (0.0, True), "object_height": (0.0, False), "pregrasp_distance": (0.0, True),
     "max_pregrasp_distance": (0.0, True), "approach_clearance": (0.0, True),
-    "squeeze_amount": (0.0, True), "load_g": (0.0, True), "solver_position_iterations": (1, True),
+    "squeeze_amount": (0.0, True), "load_g": (0.0, True), "load_settle_speed": (0.0, True),
+    "load_settle_spin": (0.0, True), "solver_position_iterations": (1, True),
     "solver_velocity_iterations": (0, True), "success_min_lift": (0.0, True), "lift_height": (0.0, True),
 }
 
@@ -156,6 +168,7 @@ _MAX = {
     "friction": 10.0, "restitution": 1.0,  # coefficients: > 10 is glue, > 1 creates energy
     "contact_offset": 0.05, "rest_offset": 0.05, "touch_distance": 0.1,  # m; beyond, "touching" is not contact
     "max_initial_penetration": 0.02,  # m: 2 cm inside the object is no grasp to judge
+    "load_settle_speed": 0.1, "load_settle_spin": 3.0, "load_settle_time": 5.0, "load_calm_time": 5.0,
     "object_height": 10.0, "pregrasp_distance": 0.5, "max_pregrasp_distance": 0.5, "approach_clearance": 0.02, "squeeze_amount": 1.0, "load_g": 20.0,
     "load_max_drift": 0.5, "load_max_rotation": math.pi, "lift_height": 2.0, "success_min_lift": 2.0,
     "success_max_drift": 0.5, "direction_max_drift": 0.5,

@@ -180,6 +180,30 @@ def hand_directions(t: Trial) -> list[tuple[np.ndarray, str]]:
     return out
 
 
+def apply_load(t: Trial, force: np.ndarray, label: str, start: np.ndarray, seconds: float, max_drift: float,
+               max_turn: float) -> tuple[float, float]:
+    """`force` on the object for `seconds`, or until it has settled in the hand (PhysicsConfig's
+    load_settle_*: slow for load_calm_time, and unable at that pace to reach `max_drift` / `max_turn` in
+    the time left); returns the object's (drift m, turn rad) relative to the hand since `start`."""
+    ph = t.physics
+    n, dt = ph.steps(seconds), 1.0 / ph.control_hz
+    earliest, calm_needed = ph.steps(ph.load_settle_time), ph.steps(ph.load_calm_time)
+    v_max, w_max = ph.load_settle_speed * dt, ph.load_settle_spin * dt  # per control period
+    rel, calm = start, 0
+    for k in range(1, n + 1):
+        t.hold_still(f"load {label}", force)
+        prev, rel = rel, t.relative_pose()
+        if v_max <= 0 or k == n:
+            continue
+        step, spin = motion(prev, rel)
+        calm = calm + 1 if step <= v_max and spin <= w_max else 0
+        if k >= earliest and calm >= calm_needed:
+            drift, turn = motion(start, rel)
+            if drift + v_max * (n - k) <= max_drift and turn + w_max * (n - k) <= max_turn:
+                return drift, turn
+    return motion(start, rel)
+
+
 def load_test(t: Trial, directions, check_rotation: bool, stop_at_failure: bool) -> tuple[list, dict]:
     """Each load from the same closed state; returns (checks, info)."""
     s, ph = t.scene, t.physics
@@ -191,9 +215,8 @@ def load_test(t: Trial, directions, check_rotation: bool, stop_at_failure: bool)
     checks, drifts, turns = [], [], []
     for d, label in directions:
         s.set_state(closed)
-        for _ in range(ph.steps(seconds)):
-            t.hold_still(f"load {label}", weight * d)
-        drift, turn = motion(start, t.relative_pose())
+        drift, turn = apply_load(t, weight * d, label, start, seconds, max_drift,
+                                 ph.load_max_rotation if check_rotation else np.inf)
         drifts.append(drift)
         turns.append(turn)
         ok = [(drift <= max_drift, f"object slipped {drift * 100:.1f} cm under the load {label}")]

@@ -117,6 +117,26 @@ def test_starting_inside_the_hulls_fails(hand):
     assert len(info["closed_grasp"]) == len(full["closed_grasp"]) and info["closed_contact_links"]
 
 
+@pytest.mark.parametrize("hand", HANDS)
+def test_a_settled_load_ends_early_with_the_full_loads_verdict(hand):
+    """The loads end once the object has settled in the hand (PhysicsConfig.load_settle_*): fewer steps,
+    the verdict and the drifts of the full loads (load_settle_speed=0 runs every load for its full time)."""
+    obj, g = GOOD[hand]
+    early = make(hand, obj, metrics=None)
+    full = make(hand, obj, metrics=None, physics={"load_settle_speed": 0.0})
+    early.reset(seed=0)
+    full.reset(seed=0)
+    a, b = early.step(g)[4], full.step(g)[4]
+    ph = full.unwrapped.physics
+    assert a["success"] and b["success"] and a["directions_tested"] == b["directions_tested"] == 6
+    assert b["sim_steps"] == 1 + (ph.steps(0.15) + ph.steps(ph.close_time) + ph.steps(ph.squeeze_time)
+                                  + 6 * ph.steps(ph.load_time)) * ph.substeps  # the probe's step, then every period
+    assert a["sim_steps"] < b["sim_steps"]
+    # settled: what the rest of each load adds is far below the 2 cm / 20 deg bounds
+    np.testing.assert_allclose(a["direction_drifts"], b["direction_drifts"], atol=1e-3)
+    np.testing.assert_allclose(a["direction_rotations"], b["direction_rotations"], atol=np.radians(3))
+
+
 def test_heavy_object_is_not_held():
     """Real mass, no clamp: the Panda's fingers (force limit) cannot hold a 4 cm cube of 20 kg."""
     obj, g = GOOD["panda"]

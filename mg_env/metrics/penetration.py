@@ -63,6 +63,7 @@ class CollisionModel:
 
         pieces = [trimesh.Trimesh(np.asarray(h, dtype=np.float64), process=False).convex_hull for h in hulls]
         self.planes = [hull_planes(m) for m in pieces]
+        self.boxes = [np.asarray(m.bounds) for m in pieces]  # a point outside a piece's box is outside the piece
         merged = trimesh.util.concatenate(pieces)
         self.points = np.asarray(trimesh.sample.sample_surface(merged, HULL_SAMPLES, seed=HULL_SEED)[0])
         self.lo, self.hi = merged.bounds
@@ -71,10 +72,11 @@ class CollisionModel:
         """(N,) depth (m) of points inside the union of the pieces (the deepest piece), 0 outside."""
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
         out = np.zeros(len(pts))
-        near = np.flatnonzero(np.all((pts >= self.lo) & (pts <= self.hi), axis=1))
-        for P in self.planes:
-            d = -(pts[near] @ P[:, :3].T - P[:, 3]).max(1)  # > 0 inside this piece
-            out[near] = np.maximum(out[near], d)
+        for P, (lo, hi) in zip(self.planes, self.boxes):
+            near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+            if len(near):
+                d = -(pts[near] @ P[:, :3].T - P[:, 3]).max(1)  # > 0 inside this piece
+                out[near] = np.maximum(out[near], d)
         return out
 
 
@@ -100,10 +102,14 @@ def initial_penetration(spec, grasp, asset) -> float:
     hand_in = float(cm.depth(ph.points).max(initial=0.0))
     lo, hi = ph.points.min(0) - AABB_MARGIN, ph.points.max(0) + AABB_MARGIN
     near = cm.points[np.all((cm.points >= lo) & (cm.points <= hi), axis=1)]
-    if len(near):  # only pieces' points near the hand's surface can be inside it by up to NEAR_SURFACE
-        from scipy.spatial import cKDTree
+    # the pieces' points inside the hand's geoms, then (NEAR_SURFACE) only those near the hand's surface:
+    # in this order the nearest-point query runs on the few points inside, not on every point near the hand
+    sd = hand_signed_distance(s, ph.poses, near, inside_only=True)
+    inside = sd < 0
+    if not inside.any():
+        return hand_in
+    from scipy.spatial import cKDTree
 
-        d, _ = cKDTree(ph.points).query(near, distance_upper_bound=NEAR_SURFACE)
-        near = near[np.isfinite(d)]
-    obj_in = float(max(0.0, -hand_signed_distance(s, ph.poses, near, inside_only=True).min(initial=0.0))) if len(near) else 0.0
+    d, _ = cKDTree(ph.points).query(near[inside], distance_upper_bound=NEAR_SURFACE)
+    obj_in = float(max(0.0, -sd[inside][np.isfinite(d)].min(initial=0.0)))
     return max(hand_in, obj_in)
