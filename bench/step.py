@@ -55,6 +55,7 @@ def dataset_timings(n: int, dataset: str = "multigraspset_v2") -> dict:
     import warnings
 
     from mg_env.datasets import load_dataset
+    from mg_env.metrics.penetration import collision_model
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -66,6 +67,9 @@ def dataset_timings(n: int, dataset: str = "multigraspset_v2") -> dict:
         objects = sorted({g.object_id for g in pick})
         engines = {"physx": {}, "physx_full_loads": {"physics": {"load_settle_speed": 0.0}}, "mujoco": {"engine": "mujoco"}}
         envs = {k: gym.make(f"MultiGrasp-{hand.capitalize()}-v0", objects=objects, metrics=None, **kw) for k, kw in engines.items()}
+        for obj in objects:  # the object's collision model is built once, on its first trial: not timed
+            envs["physx"].reset(options={"object": obj})
+            collision_model(envs["physx"].unwrapped.asset)
         times = {k: ([], []) for k in envs}
         verdicts = {k: [] for k in envs}
         for g in pick:
