@@ -17,6 +17,7 @@ import numpy as np
 
 from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.grasp import Grasp
+from mg_env.metrics.penetration import initial_penetration
 from mg_env.robust import robust_verdict
 
 DECIMALS = 5  # 0.01 mm / 1e-5 rad
@@ -46,10 +47,21 @@ class PhysicsFilter:
         self.robust_k = int(robust_k)
         self.n_tested = self.n_success = self.n_kept = 0
 
+    def prepared(self, grasp: Grasp) -> Grasp:
+        """The grasp exactly as `test` hands it to the env: rounded, validated (joints clipped), rounded."""
+        g, _ = rounded(grasp).validated()
+        return rounded(g)
+
+    def placeable(self, grasp: Grasp) -> bool:
+        """The env's first check without a trial: the initial penetration it will measure
+        (`mg_env.metrics.penetration.initial_penetration` of the prepared grasp) within
+        `PhysicsConfig.max_initial_penetration` of this env. A grasp that fails it fails the trial
+        with "initial penetration", so the generators skip it instead of spending a test on it."""
+        depth = initial_penetration(self.env.spec_hand, self.prepared(grasp), self.env.asset)
+        return depth <= self.env.physics.max_initial_penetration
+
     def test(self, grasp: Grasp) -> tuple[bool, Grasp, dict]:
-        g = rounded(grasp)
-        g, _ = g.validated()
-        g = rounded(g)
+        g = self.prepared(grasp)
         _, reward, _, _, info = self.env.step(g)
         self.n_tested += 1
         self.n_success += int(reward > 0)

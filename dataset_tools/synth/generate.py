@@ -34,7 +34,9 @@ from mg_env.hands import get_hand
 from mg_env.metrics import CONTACT_EPS, object_query, posed_hand
 from mg_env.protocols import failure_kind
 
-FAST = {"dex_batch": 0, "dex_steps": 100, "dex_rounds": 3}  # dex_batch 0: auto, see dex_batch()
+# dex_mode "close": starts slid in and closed to contact, no gradient steps (`DexOptimizer.sample_closed`);
+# "optimise": dex_steps of the energy optimiser (`DexOptimizer.run`, the fast preset before "close")
+FAST = {"dex_batch": 0, "dex_steps": 100, "dex_rounds": 3, "dex_mode": "close"}  # dex_batch 0: auto, see dex_batch()
 ANTIPODAL_CHUNK = 3  # antipodal candidates sampled per requested grasp at a time (measured acceptance 0.3-0.5)
 DEFAULTS = {"preset": "fast", "panda_candidates_factor": 10, "max_tests_factor": 6, "part_tries": 6,
             "batch": 64, "steps": 300, "max_rounds": 2, **FAST}
@@ -89,9 +91,12 @@ def _dex_rounds(asset, spec, p, rng, extra, k):
     opt = DexOptimizer(spec, cfg, device=p.get("device"))
     q = object_query(asset)
     aim = yield graspable_parts(asset)
+    if p["dex_mode"] not in ("close", "optimise"):
+        raise ValueError(f"params['dex_mode'] must be 'close' or 'optimise', got {p['dex_mode']!r}")
+    sample = opt.sample_closed if p["preset"] == "fast" and p["dex_mode"] == "close" else opt.run
     for _ in range(rounds):
         # later rounds aim only at the parts that still lack a grasp (sent in by generate)
-        res = opt.run(asset, seed=int(rng.integers(2**31)), parts=aim or None)
+        res = sample(asset, seed=int(rng.integers(2**31)), parts=aim or None)
         _, _, fid = q.closest(res["contact_points"].reshape(-1, 3))
         parts = q.face_parts[fid].reshape(res["contact_points"].shape[:2])
         out = []
@@ -161,12 +166,12 @@ def generate(asset, hand, k: int, rng: np.random.Generator, filt, params: dict |
     holdable = next(rounds)
     t_gen, t_filter = time.process_time() - t0, 0.0
     names = list(asset.part_names)
-    per = {n: {"holdable": i in holdable, "candidates": 0, "tested": 0, "kept": 0, "failures": Counter()}
+    per = {n: {"holdable": i in holdable, "candidates": 0, "gated": 0, "tested": 0, "kept": 0, "failures": Counter()}
            for i, n in enumerate(names)}
     kept: list[tuple[Grasp, dict, float | None, int]] = []
     failures: Counter = Counter()
     max_tests = p["max_tests_factor"] * k
-    n_cand, n_rounds = 0, 0
+    n_cand, n_rounds, n_gated = 0, 0, 0
 
     def covered(part: int) -> bool:
         return part < 0 or part not in holdable or per[names[part]]["kept"] > 0 or \
@@ -195,8 +200,13 @@ def generate(asset, hand, k: int, rng: np.random.Generator, filt, params: dict |
                 if all(covered(i) for i in holdable):
                     break
                 continue
-            ok, g, info = filt.test(c.grasp)
             rec = per[names[c.part]] if c.part >= 0 else None
+            if not filt.placeable(c.grasp):  # the env's initial-penetration rule: it would fail, untested
+                n_gated += 1
+                if rec is not None:
+                    rec["gated"] += 1
+                continue
+            ok, g, info = filt.test(c.grasp)
             if rec is not None:
                 rec["tested"] += 1
             if ok:
@@ -220,15 +230,17 @@ def generate(asset, hand, k: int, rng: np.random.Generator, filt, params: dict |
         per[names[worst]]["kept"] -= 1
         kept.pop(j)
     report = {"generator": gen_name, "preset": p["preset"], "rounds": n_rounds, "candidates": n_cand,
-              "tested": filt.n_tested, "kept": len(kept), "failures": dict(failures.most_common(6)), "parts": {}, **extra}
+              "gated_penetration": n_gated, "tested": filt.n_tested, "kept": len(kept), "failures": dict(failures.most_common(6)), "parts": {}, **extra}
     for n, r in per.items():
         r = {**r, "failures": dict(r["failures"].most_common(3))}
         if r["kept"] == 0:
             r["reason"] = ("smaller than a grasp target" if not r["holdable"] else
                            "no candidate aimed at it" if r["candidates"] == 0 else
+                           f"all {r['gated']} candidates past the initial-penetration rule" if r["gated"] and not r["tested"] else
                            f"none of {r['tested']} tested held" if r["tested"] else "no test budget left")
         report["parts"][n] = r
     if len(kept) < k:
         report["reason"] = (f"{len(kept)} of {k}: {filt.n_tested} physics tests of {n_cand} candidates "
-                            f"(budget {max_tests}); failures: {dict(failures.most_common(3))}")
+                            f"({n_gated} past the initial-penetration rule, untested; budget {max_tests}); "
+                            f"failures: {dict(failures.most_common(3))}")
     return Generated([e[:3] for e in kept], n_cand, t_gen, t_filter, report)
