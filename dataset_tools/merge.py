@@ -2,9 +2,9 @@
 
     python -m dataset_tools.merge SRC [SRC ...] --out DST [--hands allegro shadow panda]
 
-For datasets built in pieces (other machines, other budgets, a re-judged older build): every
-object whose shards are finished for all hands in some source is taken (the first source that has
-it wins), the shards are copied to DST/shards with their own stats (each keeps the parameters it
+For datasets built in pieces (other machines, other budgets, a re-judged older build, one hand at a
+time): every object whose shards are finished for all hands in some source is taken (the first source
+that has it wins; an object no single source has for every hand is put together hand by hand), the shards are copied to DST/shards with their own stats (each keeps the parameters it
 was built with), and DST is finalised like a build: conversations, bounds, stats, card, manifest.
 The merge does not re-judge: merge only folders judged by the same test (`dataset_tools.rejudge`).
 --hands: the hands DST holds (an object is taken when its shards of these hands are finished). DST is
@@ -31,31 +31,46 @@ def complete_objects(src: Path, hands) -> list[str]:
     return sorted(o for o in objects if all(shard_name(o, h) in done for h in hands))
 
 
+def pick_shards(sources: list[Path], hands) -> dict[str, dict[str, Path]]:
+    """{object: {hand: source}}: an object finished for all hands in one source comes whole from the first
+    such source; one finished in none of them alone is put together from several (each hand from the first
+    source that has it: a dataset built hand by hand); an object some hand has in no source is left out."""
+    out: dict[str, dict[str, Path]] = {}
+    for src in sources:
+        for o in complete_objects(src, hands):
+            out.setdefault(o, {h: src for h in hands})
+    done = {src: {p.stem for p in (src / "shards").glob("*.json")} for src in sources}
+    for o in sorted({name.partition("__")[0] for names in done.values() for name in names} - set(out)):
+        where = {h: next((src for src in sources if shard_name(o, h) in done[src]), None) for h in hands}
+        if all(where.values()):
+            out[o] = where
+    return dict(sorted(out.items()))
+
+
 def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0) -> dict:
     from mg_env.cache import atomic_write_json
 
     out = Path(out)
     (out / "shards").mkdir(parents=True, exist_ok=True)
     remove_stale_temp_files(out / "shards")  # of a killed merge (the caller holds DST's lock)
-    taken: dict[str, str] = {}
-    for src in map(Path, sources):
-        for o in complete_objects(src, hands):
-            if o in taken:
-                continue
-            for h in hands:  # the rows first (atomically), the .json last: it marks the shard finished
-                raw = shard_path(src, o, h, ".json").read_bytes()
-                rows = shard_rows(src, o, h)
-                try:
-                    check_shard(o, h, json.loads(raw), rows)
-                except ValueError as e:
-                    raise ValueError(f"merge: source {src}: {e}") from None
-                write_parquet(shard_path(out, o, h, ".parquet"), rows)
-                atomic_write_bytes(shard_path(out, o, h, ".json"), raw)
-            taken[o] = str(src)
+    taken: dict[str, str | dict[str, str]] = {}
+    picked = pick_shards(list(map(Path, sources)), hands)
+    for o, where in picked.items():
+        for h, src in where.items():  # the rows first (atomically), the .json last: it marks the shard finished
+            raw = shard_path(src, o, h, ".json").read_bytes()
+            rows = shard_rows(src, o, h)
+            try:
+                check_shard(o, h, json.loads(raw), rows)
+            except ValueError as e:
+                raise ValueError(f"merge: source {src}: {e}") from None
+            write_parquet(shard_path(out, o, h, ".parquet"), rows)
+            atomic_write_bytes(shard_path(out, o, h, ".json"), raw)
+        sources_used = sorted({str(src) for src in where.values()})
+        taken[o] = sources_used[0] if len(sources_used) == 1 else {h: str(src) for h, src in where.items()}
     if not taken:
         raise ValueError(f"merge: no object is finished for all hands {list(hands)} in the sources")
     objects = sorted(taken)
-    request = {"hands": list(hands), "objects": objects, "seed": seed, "merged_from": sorted(set(taken.values())),
+    request = {"hands": list(hands), "objects": objects, "seed": seed, "merged_from": sorted({str(src) for where in picked.values() for src in where.values()}),
                "object_sources": taken}
     atomic_write_json(out / BUILD_FILE, request)
     return finalize(out, objects, list(hands), seed, request=request)
@@ -64,7 +79,8 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
 def main(argv: list[str] | None = None) -> int:
     ap = Parser(description=__doc__.split("\n")[0])
     ap.add_argument("sources", nargs="+",
-                    help="dataset folders with finished shards (the first that has an object wins)")
+                    help="dataset folders with finished shards (the first that has an object wins; "
+                         "one that no source has for every hand is put together hand by hand)")
     ap.add_argument("--out", required=True, help="the merged dataset's folder: new, empty, or a dataset of this tool")
     ap.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the conversations")
     ap.add_argument("--hands", nargs="+", default=list(HANDS), help="hands of the merged dataset")

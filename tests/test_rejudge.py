@@ -82,6 +82,27 @@ def test_merge_takes_each_finished_object_once(tmp_path):
     assert sources == {"cube_6cm": str(half), "mug_000": str(FIXTURE)}
 
 
+def test_merge_puts_an_object_together_from_sources_built_hand_by_hand(tmp_path):
+    from dataset_tools.merge import merge
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(FIXTURE, a)
+    shutil.copytree(FIXTURE, b)
+    (a / "shards" / "mug_000__panda.json").unlink()  # a: mug_000 without Panda; b: mug_000 with Panda only
+    for hand in ("allegro", "shadow"):
+        (b / "shards" / f"mug_000__{hand}.json").unlink()
+    (b / "shards" / "cube_6cm__panda.json").unlink()
+    merge([a, b], tmp_path / "dst")
+    ds, ref = load_dataset(tmp_path / "dst"), load_dataset(FIXTURE)
+    assert sorted(g.grasp_id for g in ds.grasps) == sorted(g.grasp_id for g in ref.grasps)
+    sources = json.loads((tmp_path / "dst" / "build.json").read_text())["object_sources"]
+    assert sources == {"cube_6cm": str(a), "mug_000": {"allegro": str(a), "shadow": str(a), "panda": str(b)}}
+    (a / "shards" / "cube_6cm__shadow.json").unlink()  # now Shadow's cube_6cm is in neither: left out
+    (b / "shards" / "cube_6cm__shadow.json").unlink()
+    merge([a, b], tmp_path / "dst2")
+    assert {g.object_id for g in load_dataset(tmp_path / "dst2").grasps} == {"mug_000"}
+
+
 def test_a_second_rejudge_into_one_folder_is_refused(tmp_path, capsys):
     import fcntl
 
