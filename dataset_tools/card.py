@@ -132,13 +132,35 @@ def part_counts(rows: list[dict], shard_stats: list[dict], parts: dict[str, list
     return out
 
 
+def source_counts(rows: list[dict], shard_stats: list[dict], hands: list[str], k: int) -> dict:
+    """Per object source (mg_env.objects.source_of): objects, and per hand grasps, tested candidates,
+    acceptance and the pairs short of k grasps."""
+    from mg_env.objects import source_of
+
+    out: dict[str, dict] = {}
+    for s in shard_stats:
+        d = out.setdefault(source_of(s["object_id"]), {"objects": set(), "hands": {}})
+        d["objects"].add(s["object_id"])
+        c = d["hands"].setdefault(s["hand"], {"grasps": 0, "tested": 0, "pairs": 0, "short": 0})
+        c["grasps"] += s["n_kept"]
+        c["tested"] += s["n_tested"]
+        c["pairs"] += 1
+        c["short"] += int(bool(k) and s["n_kept"] < k)
+    for d in out.values():
+        d["objects"] = len(d["objects"])
+        for c in d["hands"].values():
+            c["acceptance"] = c["grasps"] / c["tested"] if c["tested"] else 0.0
+    return dict(sorted(out.items()))
+
+
 def card_stats(rows: list[dict], shard_stats: list[dict], parts: dict[str, list[str]], k: int, hands: list[str]) -> dict:
     """The card's measured sections (merged into the build's stats.json)."""
     short = [{"shard": f"{s['object_id']}__{s['hand']}", "kept": s["n_kept"], "candidates": s["n_candidates"],
               "tested": s["n_tested"], "why": short_reason(s)} for s in shard_stats if s["n_kept"] < k]
     return {"k": k, "categories": sorted({r["category"] for r in rows}), "quality": quality(rows, hands),
             "build_time": build_time(shard_stats, hands), "short_shards": short,
-            "splits": split_counts(rows, hands), "parts": part_counts(rows, shard_stats, parts)}
+            "splits": split_counts(rows, hands), "parts": part_counts(rows, shard_stats, parts),
+            "sources": source_counts(rows, shard_stats, hands, k)}
 
 
 # --- the long lists: rows of pairs.csv / parts.csv -------------------------------------------------
@@ -218,10 +240,28 @@ def dataset_card(s: dict) -> str:
                  f"{sum(d['tested'] for d in tot)} | {sum(d['physics_success'] for d in tot)} | - |")
     lines += ["", "Objects: with at least one kept grasp. Acceptance = kept / physically tested candidates (kept: env "
               "success and initial penetration <= 3 mm).", ""]
-    lines += _split_lines(s) + _conversation_lines(s) + _rejudge_lines(s) + _recheck_lines(s)
+    lines += _source_lines(s) + _split_lines(s) + _conversation_lines(s) + _rejudge_lines(s) + _recheck_lines(s)
     lines += card_lines(s.get("cross_check", {}))
     lines += _coverage_lines(s) + _quality_lines(s) + _time_lines(s) + _part_lines(s)
     return "\n".join(lines)
+
+
+def _source_lines(s: dict) -> list[str]:
+    src = s.get("sources")
+    if not src or len(src) < 2:  # one source: the per-hand table says it all
+        return []
+    hands = s["hands"]
+    rows = []
+    for name, d in src.items():
+        cells = []
+        for h in hands:
+            c = d["hands"].get(h)
+            cells.append(f"{c['grasps']} ({c['acceptance']:.2f}; {c['short']} of {c['pairs']} short)" if c else "-")
+        rows.append([name, d["objects"], *cells])
+    return ["## Per object source", ""] + _table(["Source", "Objects", *hands], rows) + \
+           ["", "Each cell: kept grasps (acceptance = kept / tested; object-hand pairs short of the requested "
+            f"{s.get('k') or '-'} grasps, of the pairs built). Sources: mg_env.objects.source_of (procedural, real: "
+            "mg_env/objects/real.py, imported).", ""]
 
 
 def _split_lines(s: dict) -> list[str]:

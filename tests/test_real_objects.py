@@ -157,6 +157,23 @@ def test_real_set_table_splits_and_listing():
         O.list_objects(source="scanned")
     pinned = R.pinned()
     assert set(pinned) == set(ids) and all(pinned[i]["split"] == O.split_of(i) for i in ids)
+    assert {O.source_of(i) for i in ids} == {"real"}
+    assert O.source_of("mug_000") == O.source_of("cube_4cm") == "procedural" and O.source_of("my_scan") == "imported"
+
+
+def test_the_card_counts_each_object_source():
+    from dataset_tools.card import _source_lines, source_counts
+
+    stats = [{"object_id": "mug_000", "hand": "panda", "n_kept": 8, "n_tested": 10},
+             {"object_id": "real_bowl", "hand": "panda", "n_kept": 2, "n_tested": 20},
+             {"object_id": "real_milk", "hand": "panda", "n_kept": 8, "n_tested": 12}]
+    src = source_counts([], stats, ["panda"], k=8)
+    assert src["procedural"] == {"objects": 1, "hands": {"panda": {"grasps": 8, "tested": 10, "pairs": 1, "short": 0,
+                                                                  "acceptance": 0.8}}}
+    assert src["real"]["objects"] == 2 and src["real"]["hands"]["panda"]["short"] == 1
+    assert src["real"]["hands"]["panda"]["acceptance"] == 10 / 32
+    text = "\n".join(_source_lines({"sources": src, "hands": ["panda"], "k": 8}))
+    assert "| real | 2 | 10 (0.31; 1 of 2 short) |" in text
 
 
 def test_real_sizes_match_the_real_objects():

@@ -77,6 +77,16 @@ def split_of(object_id: str) -> str:
     return _hash_split(object_id)
 
 
+def source_of(object_id: str) -> str:
+    """"procedural" (primitives and procedural categories), "real" (real.py) or "imported" (anything else:
+    the user library), as `list_objects(source=...)` groups them."""
+    from .real import real_categories
+
+    if object_id in PRIMITIVES or object_id in _procedural()[0]:
+        return "procedural"
+    return "real" if object_id in real_categories() else "imported"
+
+
 def _all_categories(source: str | None = None) -> dict[str, str]:
     """{id: category} of a source (SOURCES; None: primitives, procedural and the user library)."""
     if source is not None and source not in SOURCES:
@@ -220,5 +230,5 @@ def load_asset(object_id: str) -> Asset:
     raise ValueError(f"unknown object {object_id!r}; see list_objects() ({len(list_objects())} objects)")
 
 
-__all__ = ["Asset", "PointCloud", "N_POINTS", "CATEGORIES", "list_objects", "list_categories", "load_asset",
+__all__ = ["Asset", "PointCloud", "N_POINTS", "CATEGORIES", "list_objects", "list_categories", "load_asset", "source_of",
            "split_of"]
