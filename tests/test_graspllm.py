@@ -310,7 +310,8 @@ def test_contact_decoder_with_cache_matches_full_forward(untrained_contacts):
     with torch.no_grad():
         h, _ = m.hidden(m.embed(torch.tensor([ids]), tokens, s))
     at_fingers = h[0, P:P + 2 * K:2]  # the hidden state at each <finger:f> predicts its entry
-    assert (m.contact_logits(at_fingers).argmax(-1) - 1).tolist() == entries
+    pe = m.adaptor(tokens).expand(K, -1, -1)
+    assert (m.contact_logits(at_fingers, pe).argmax(-1) - 1).tolist() == entries
     assert np.array_equal(m.bin_logits(h[0, P + 2 * K - 1:-1]).argmax(-1).numpy(), bins)
     # the one-pass head reads the last entry's state
     par = m.decode_bins(tokens, s, "Grasp it.", "shadow", "parallel")
@@ -422,7 +423,8 @@ def test_tiny_contact_config_trains_and_its_losses_fall(trained_contacts):
     o = obs_of("mug_000", "shadow", "Grasp the mug.")
     text, grasps = m.chat(o["points"], o["scale"], ["Grasp the mug."], max_new=40)
     assert grasps and text.count("<contacts>") == len(grasps)  # every grasp it writes carries its entries
-    assert m.fmt.answer_ids(text).count(m.vocab.finger(hand_fingers(grasps[0][0])[0])) == len(grasps)
+    again = m.fmt.answer_ids(text)  # the text re-encodes with every grasp's block
+    assert sum(m.vocab.is_finger(t) for t in again) == sum(len(hand_fingers(h)) for h, _ in grasps)
     # a history in text form, with and without its <contacts> block, encodes to the training ids
     conv = next(c for c in load_dataset(FIXTURE).conversations if c.type == "cross_hand")
     ds = load_dataset(FIXTURE)

@@ -111,9 +111,15 @@ class GraspLLM(nn.Module):
         is_scale = (ids == self.vocab.scale)[..., None]
         x = x + is_scale * self.scale_mlp(torch.log(scales.clamp_min(1e-4))[:, None] / 3.0)[:, None]
         slot = ids == POINT_SLOT
-        if slot.any():
+        k = ids - (self.vocab.point0 + 1)  # <point:i> -> i
+        at_point = (k >= 0) & (k < self.vocab.n_points)
+        if slot.any() or at_point.any():
             p = self.adaptor(points)  # (B, G, H); every row has exactly G slots, in order
-            x = x.masked_scatter(slot[..., None], p[slot.any(1)].to(x.dtype))
+            if slot.any():
+                x = x.masked_scatter(slot[..., None], p[slot.any(1)].to(x.dtype))
+            if at_point.any():  # a contact entry carries the point token it names: its row + that token's embedding
+                picked = p.gather(1, k.clamp(0, self.vocab.n_points - 1)[..., None].expand(-1, -1, p.shape[-1]))
+                x = x + at_point[..., None] * picked
         return x
 
     def hidden(self, x: torch.Tensor, mask: torch.Tensor | None = None, cache=None):
@@ -127,10 +133,15 @@ class GraspLLM(nn.Module):
         b0 = self.vocab.bin0 - self.vocab.base_vocab
         return h @ self.new_emb.weight[b0:b0 + self.vocab.n_bins].T
 
-    def contact_logits(self, h: torch.Tensor) -> torch.Tensor:
-        """(..., H) -> (..., G + 1): class 0 = <point:none>, class i + 1 = point token i."""
+    def contact_logits(self, h: torch.Tensor, point_emb: torch.Tensor) -> torch.Tensor:
+        """h (N, H), the point tokens' adaptor embeddings of each row's object (N, G, H) -> (N, G + 1): class
+        0 = <point:none>, class i + 1 = point token i. A pointer: the logit of <point:i> is h . (its row +
+        point token i's embedding), so a contact can be learned as "the token that looks like this part",
+        which a row per index alone cannot (the index of a place differs between objects: FPS order)."""
         c0 = self.vocab.point0 - self.vocab.base_vocab
-        return h @ self.new_emb.weight[c0:c0 + self.vocab.n_contact].T
+        static = h @ self.new_emb.weight[c0:c0 + self.vocab.n_contact].T
+        pointer = torch.einsum("nh,ngh->ng", h, point_emb)
+        return static + F.pad(pointer, (1, 0))
 
     def new_tokens(self, ids: list[int]) -> torch.Tensor:
         """Input embeddings (1, n, H) of special tokens (not <scale>, whose embedding needs the cloud)."""
@@ -164,7 +175,7 @@ class GraspLLM(nn.Module):
             terms.append(F.cross_entropy(bl, target, reduction="sum"))
             stats["bin_acc"] = float((bl.argmax(-1) == target).float().mean())
         if is_con.any():
-            cl = self.contact_logits(h[is_con])
+            cl = self.contact_logits(h[is_con], self.adaptor(batch["points"])[is_con.nonzero()[:, 0]])
             target = lab[is_con] - self.vocab.point0
             terms.append(F.cross_entropy(cl, target, reduction="sum"))
             stats["contact_acc"] = float((cl.argmax(-1) == target).float().mean())
@@ -246,7 +257,7 @@ class GraspLLM(nn.Module):
         else:
             h, cache = self.hidden(x, cache=DynamicCache())
             if self.vocab.n_points:
-                entries, h, cache = self._ar_contacts([], cache, hand, contacts, temperature, generator)
+                entries, h, cache = self._ar_contacts([], cache, tokens, hand, contacts, temperature, generator)
         if decode == "parallel":
             lg = self.parallel_logits(h[:, -1], hand)[0]
             return entries, self._pick(lg, temperature, generator).numpy()
@@ -258,8 +269,8 @@ class GraspLLM(nn.Module):
         """Bins (D,) of one grasp for `hand` (`decode_grasp` without its contact entries)."""
         return self.decode_grasp(tokens, scale, question, hand, decode, temperature, generator, contacts)[1]
 
-    def _ar_contacts(self, pending: list[int], cache, hand: str, forced, temperature: float = 0.0,
-                     generator=None) -> tuple[list[int], torch.Tensor, object]:
+    def _ar_contacts(self, pending: list[int], cache, tokens: torch.Tensor, hand: str, forced,
+                     temperature: float = 0.0, generator=None) -> tuple[list[int], torch.Tensor, object]:
         """One contact entry per finger of `hand`: `pending` special tokens (e.g. the hand token) are fed
         first, then per finger its forced <finger:f> and the entry, picked over the G + 1 contact tokens
         (or the forced one). Returns (entries, hidden states after the last entry, cache)."""
@@ -267,14 +278,15 @@ class GraspLLM(nn.Module):
         forced = forced if forced is not None else [None] * len(fingers)
         if len(forced) != len(fingers):
             raise ValueError(f"{hand}: {len(forced)} forced contact entries for its {len(fingers)} fingers")
-        out = []
+        out, pe = [], self.adaptor(tokens)
+        feed = lambda ids: self.embed(torch.tensor([ids]), tokens, torch.ones(1))  # no <scale> among them
         for f, c in zip(fingers, forced):
-            h, cache = self.hidden(self.new_tokens(pending + [self.vocab.finger(f)]), cache=cache)
+            h, cache = self.hidden(feed(pending + [self.vocab.finger(f)]), cache=cache)
             if c is None:
-                c = int(self._pick(self.contact_logits(h[:, -1]), temperature, generator)[0]) - 1
+                c = int(self._pick(self.contact_logits(h[:, -1], pe), temperature, generator)[0]) - 1
             out.append(int(c))
             pending = [self.vocab.contact(int(c))]
-        h, cache = self.hidden(self.new_tokens(pending), cache=cache)
+        h, cache = self.hidden(feed(pending), cache=cache)
         return out, h, cache
 
     def _ar_bins(self, h, cache, D: int, temperature: float = 0.0, generator=None) -> tuple[list[int], torch.Tensor, object]:
@@ -381,7 +393,7 @@ class GraspLLM(nn.Module):
                 hand = hand_ids[nxt]
                 entries = None
                 if self.vocab.n_points:
-                    entries, h, cache = self._ar_contacts([nxt], cache, hand, None)
+                    entries, h, cache = self._ar_contacts([nxt], cache, tokens, hand, None)
                 else:
                     h, cache = self.hidden(self.new_tokens([nxt]), cache=cache)
                 bins, h, cache = self._ar_bins(h, cache, self.binner.dim(hand))
