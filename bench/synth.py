@@ -58,6 +58,7 @@ def run_hand(preset: str, hand: str, objects: list[str], k: int) -> dict:
         ann = [annotate(g, asset) for g, _, _ in gen.kept]
         filt.close()
         per_object[obj] = {"kept": len(gen.kept), "tested": gen.report["tested"], "candidates": gen.n_candidates,
+                           "gated_penetration": gen.report.get("gated_penetration", 0),
                            "cpu_s": time.process_time() - t, "generate_cpu_s": gen.t_generate,
                            "filter_cpu_s": gen.t_filter,
                            "parts": {n: {key: r[key] for key in ("holdable", "candidates", "tested", "kept", "reason") if key in r}
@@ -83,6 +84,9 @@ def run_hand(preset: str, hand: str, objects: list[str], k: int) -> dict:
     return {"preset": preset, "hand": hand, "accepted": n_kept, "requested": k * len(objects),
             "tested": sum(r["tested"] for r in per_object.values()),
             "candidates": sum(r["candidates"] for r in per_object.values()), "cpu_s": cpu,
+            "gated_penetration": sum(r["gated_penetration"] for r in per_object.values()),
+            # acceptance: kept / physics tests (candidates past the env's initial-penetration rule are not tested)
+            "acceptance": n_kept / max(1, sum(r["tested"] for r in per_object.values())),
             "accepted_per_cpu_min": n_kept / cpu * 60,
             "cpu_split_s": {"generate": sum(r["generate_cpu_s"] for r in per_object.values()),
                             "filter": sum(r["filter_cpu_s"] for r in per_object.values())},
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             r["command"], r["commit"] = res["command"], commit
             res["runs"][f"{r['preset']}/{r['hand']}"] = r
             print(f"{r['preset']:>6} {r['hand']:>7}: {r['accepted']}/{r['requested']} accepted, "
-                  f"{r['accepted_per_cpu_min']:.1f} per CPU-min, quality {json.dumps(r['quality'])}", flush=True)
+                  f"{r['accepted_per_cpu_min']:.1f} per CPU-min, acceptance {r['acceptance']:.2f}, quality {json.dumps(r['quality'])}", flush=True)
     res["wall_s"] = time.perf_counter() - t0
     _finish(res, a.out)
     return 0

@@ -46,6 +46,9 @@ def empty_shard_reason(s: dict) -> str:
     if s["n_candidates"] == 0:
         gen = (s.get("synthesis") or {}).get("generator")
         why = f"the {GENERATOR_WORDS.get(gen, 'generator')} produced no candidates"
+        measured = (s.get("synthesis") or {}).get("no_candidates")  # the sampler's own finding, when it gave one
+        if measured:
+            return f"{why}: {measured}"
         try:
             from mg_env.hands import get_hand
             from mg_env.objects import load_asset

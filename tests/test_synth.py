@@ -183,3 +183,58 @@ def test_generate_panda_parts_and_report():
     filt = PhysicsFilter("panda", "cube_6cm")
     gen = generate(load_asset("cube_6cm"), "panda", 4, np.random.default_rng(0), filt, {"max_tests_factor": 0})
     assert gen.kept == [] and filt.n_tested == 0 and "reason" in gen.report and "budget 0" in gen.report["reason"]
+
+
+# --- the "close" candidates (fast preset), the env's penetration rule as the gate, measured reasons ---
+@pytest.mark.parametrize("hand", ["allegro", "shadow"])
+def test_sample_closed_touches_without_penetrating(hand):
+    """Starts slid in and closed to contact: fingers touch the object, and most grasps pass the env's
+    initial-penetration rule as placed (what the judge measures first)."""
+    from mg_env.metrics.penetration import initial_penetration
+    from mg_env.physics import PhysicsConfig
+
+    torch.set_num_threads(1)
+    asset = load_asset("cube_6cm")
+    opt = DexOptimizer(hand, OptimConfig(batch=8), device="cpu")
+    res = opt.sample_closed(asset, seed=0)
+    assert res["grasps"].shape == (8, opt.spec.grasp_dim) and np.all(np.abs(res["grasps"][:, 3:6]) <= np.pi)
+    assert np.all((res["energy"]["total"] >= 0) & (res["energy"]["total"] <= 1))
+    start = opt.initial(asset, np.random.default_rng(0))
+    closed = torch.tensor(res["grasps"][:, 6:], dtype=opt.dtype)
+    assert float((closed - start[:, 6:]).abs().max()) > 0.1  # the fingers moved
+    pen = [initial_penetration(opt.spec, Grasp.from_vector(hand, v), asset) for v in res["grasps"]]
+    assert np.mean(np.array(pen) <= PhysicsConfig().max_initial_penetration) >= 0.5
+    obj = opt.object_field(asset)
+    d = obj.distance(opt._hand_points(opt.th.link_poses(torch.tensor(res["grasps"], dtype=opt.dtype))))
+    assert float((d.min(1).values < 0.003).float().mean()) >= 0.75  # touching (or within 3 mm)
+
+
+def test_generate_shadow_fast_keeps_grasps():
+    from dataset_tools.synth.generate import generate
+
+    torch.set_num_threads(1)
+    filt = PhysicsFilter("shadow", "cube_4cm")
+    gen = generate(load_asset("cube_4cm"), "shadow", 2, np.random.default_rng(0), filt)
+    assert len(gen.kept) == 2 and all(info["success"] for _, info, _ in gen.kept)
+    assert gen.report["tested"] <= 6 and "gated_penetration" in gen.report
+
+
+def test_placeable_is_the_envs_initial_penetration_rule():
+    filt = PhysicsFilter("panda", "cube_4cm")
+    good = Grasp("panda", [0, 0, 0.105], [np.pi, 0, 0], [0.04])
+    deep = Grasp("panda", [0, 0, 0.07], [np.pi, 0, 0], [0.04])  # the gripper's palm 1.6 cm into the cube
+    assert filt.placeable(good) and filt.test(good)[0]
+    assert not filt.placeable(deep)
+    ok, _, info = filt.test(deep)
+    assert not ok and info["failure"].startswith("initial penetration")
+
+
+def test_antipodal_no_candidates_says_what_it_measured():
+    from dataset_tools.synth.gripper import no_candidate_reason
+
+    s = AntipodalSampler()
+    s.max_width = 0.03  # a gripper that opens 3 cm on a 6 cm cube: every pair is too wide
+    assert s.sample(load_asset("cube_6cm"), 4, np.random.default_rng(0), max_tries=64) == []
+    why = no_candidate_reason(s.stats, s.max_pair_width)
+    assert why.startswith("of 64 rays into the object none met its far side within the 2.4 cm opening")
+    assert int(why.split("(")[1].split()[0]) > 0  # ... and some met it wider

@@ -113,7 +113,7 @@ def _antipodal_rounds(asset, spec, p, rng, extra, k, physics):
     panda_candidates_factor x k in all)."""
     import torch
 
-    from .gripper import AntipodalSampler
+    from .gripper import AntipodalSampler, no_candidate_reason
     from .optimizer import ObjectField
 
     legacy = p["preset"] == "legacy"
@@ -133,6 +133,8 @@ def _antipodal_rounds(asset, spec, p, rng, extra, k, physics):
         total += len(gs)
         yield [Candidate(g, int(part)) for g, part in zip(gs, sampler.last_parts)]
         if not gs or total >= budget:
+            if total == 0:  # measured: what the rays found (the report's "no_candidates")
+                extra["no_candidates"] = no_candidate_reason(stats, sampler.max_pair_width)
             return
         gs = sampler.sample(asset, min(chunk, budget - total), rng, field=field)
 

@@ -110,6 +110,40 @@ def gripper_geometry(spec: HandSpec) -> GripperGeometry:
     return GripperGeometry(axis, approach, (float(depth[0]), float(depth[1])), (float(gap0), float(gap1)), lim)
 
 
+def antipodal_rays(asset, p1: np.ndarray, n1: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 2 of the module doc on the asset's mesh, for surface points p1 (m, 3) with outward normals n1: closing
+    directions d (m, 3) within CONE of -n1, the distance t (m,) to where the ray meets the surface
+    again (inf: nowhere), and whether the exit normal is within CONE of d (an antipodal pair)."""
+    import open3d as o3d
+
+    m = len(p1)
+    v = rng.normal(size=(m, 3))
+    v -= np.sum(v * n1, 1, keepdims=True) * n1
+    v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-12
+    ang = rng.uniform(0, CONE, size=(m, 1))
+    d = -n1 * np.cos(ang) + v * np.sin(ang)
+    rays = np.concatenate([p1 + d * 1e-4, d], 1).astype(np.float32)
+    hit = object_query(asset).scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy().astype(np.float64)
+    prim = hit["primitive_ids"].numpy()
+    fin = np.isfinite(t)
+    n2 = np.zeros((m, 3))
+    n2[fin] = np.asarray(asset.mesh.face_normals)[prim[fin]]
+    return d, t, fin & (np.einsum("ij,ij->i", n2, d) >= np.cos(CONE))
+
+
+def no_candidate_reason(stats: dict, opening: float) -> str:
+    """Why the sampler kept no grasp, measured from its per-part `stats` (summed over calls): how
+    many rays met the far side within the opening, how many only wider, and that the pairs it found
+    had no collision-free approach (a bowl's thin wall gives pairs; its gripper then meets the rim)."""
+    rays, pairs, wide = (sum(s[k] for s in stats.values()) for k in ("rays", "pairs", "too_wide"))
+    if pairs == 0:
+        return (f"of {rays} rays into the object none met its far side within the {100 * opening:.1f} cm opening "
+                f"({wide} met it wider)")
+    return (f"{pairs} of {rays} rays gave a pair within the {100 * opening:.1f} cm opening, none with a "
+            f"collision-free approach of the open gripper")
+
+
 class AntipodalSampler:
     """`surface`: what the collision check tests against, "hulls" (what physics simulates, see
     `optimizer.CollisionShape`) or "mesh" (v0); `by_part`: first contacts drawn round robin over
@@ -128,6 +162,11 @@ class AntipodalSampler:
         self._open = self._points_local(self.geo.limits[1])
         # the approach sweep checks a fixed subset; the grasp pose itself all points
         self._sweep = self._open[np.random.default_rng(0).permutation(len(self._open))[:SWEEP_POINTS]]
+
+    @property
+    def max_pair_width(self) -> float:
+        """m: the widest antipodal pair the gripper takes (its opening less WIDTH_MARGIN)."""
+        return self.max_width - WIDTH_MARGIN
 
     def field(self, asset):
         """The object's signed-distance grid for triage (coarse: GRID_SPACING; exact checks decide near it)."""
@@ -198,13 +237,9 @@ class AntipodalSampler:
                field=None) -> list[Grasp]:
         """Up to n collision-free antipodal grasps; `self.stats` says per part how many rays were
         cast, how many gave a pair the gripper can span, and how many grasps were kept."""
-        import open3d as o3d
-
-        query = object_query(asset)  # rays: the mesh
         field = field or self.field(asset)
         shape = field.shape  # collision checks: the chosen surface
         pc = asset.point_cloud(2048, seed=0)
-        tri_n = np.asarray(asset.mesh.face_normals)
         parts = [k for k in range(len(asset.part_names)) if np.any(pc.parts == k)]
         pools = {k: np.flatnonzero(pc.parts == k) for k in parts}
         stats = {asset.part_names[k]: {"rays": 0, "pairs": 0, "too_wide": 0, "kept": 0} for k in parts}
@@ -212,7 +247,7 @@ class AntipodalSampler:
         out_parts: list[int] = []
         tries = 0
         max_tries = max_tries or 50 * n
-        max_w = self.max_width - WIDTH_MARGIN
+        max_w = self.max_pair_width
         while len(out) < n and tries < max_tries:
             m = int(np.clip(RAYS_PER_GRASP * (n - len(out)), *RAYS_PER_ROUND))
             tries += m
@@ -223,19 +258,7 @@ class AntipodalSampler:
                 i = rng.integers(len(pc.points), size=m)
                 part = pc.parts[i].astype(np.int64)
             p1, n1 = pc.points[i].astype(np.float64), pc.normals[i].astype(np.float64)
-            v = rng.normal(size=(m, 3))
-            v -= np.sum(v * n1, 1, keepdims=True) * n1
-            v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-12
-            ang = rng.uniform(0, CONE, size=(m, 1))
-            d = -n1 * np.cos(ang) + v * np.sin(ang)
-            rays = np.concatenate([p1 + d * 1e-4, d], 1).astype(np.float32)
-            hit = query.scene.cast_rays(o3d.core.Tensor(rays))
-            t = hit["t_hit"].numpy().astype(np.float64)
-            prim = hit["primitive_ids"].numpy()
-            fin = np.isfinite(t)
-            n2 = np.zeros((m, 3))
-            n2[fin] = tri_n[prim[fin]]
-            cone_ok = fin & (np.einsum("ij,ij->i", n2, d) >= np.cos(CONE))
+            d, t, cone_ok = antipodal_rays(asset, p1, n1, rng)
             width_ok = cone_ok & (t >= MIN_WIDTH) & (t <= max_w)
             for k in parts:
                 s = stats[asset.part_names[k]]
