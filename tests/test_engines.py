@@ -53,12 +53,22 @@ def test_mujoco_config_set_through_gym_make_reaches_the_engine():
     ({"impratio": 0.5}, "MujocoConfig.impratio must be a number >= 1, got 0.5"),
     ({"solimp": (0.9, 0.95, 0.001)}, "MujocoConfig.solimp must be five numbers"),
     ({"multiccd": "yes"}, "MujocoConfig.multiccd must be True or False"),
+    ({"arena_mb": 0}, r"MujocoConfig.arena_mb must be an integer in \[1, 4096\] \(MB\), got 0"),
     ({"sim_hz": 250}, "MujocoConfig.sim_hz=250 must be a multiple of PhysicsConfig.control_hz"),
     ({"timestep": 0.001}, r"unknown parameter\(s\) \['timestep'\]; allowed: \["),
 ])
 def test_bad_mujoco_config_through_gym_make_names_the_field(config, message):
     with pytest.raises(ValueError, match=message):
         gym.make(ID, engine="mujoco", engine_config=config)
+
+
+def test_mujoco_gets_the_arena_it_is_given():
+    env = gym.make(ID, engine="mujoco", engine_config={"arena_mb": 32})
+    try:
+        env.reset(seed=0)
+        assert env.unwrapped.sim.model.narena == 32 << 20
+    finally:
+        env.close()
 
 
 def test_physx_takes_no_engine_config():

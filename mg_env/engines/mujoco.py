@@ -83,6 +83,9 @@ class MujocoConfig:
     #                              drives are; the contact solver then sees the same dynamics as the integrator
     iterations: int = 100  # MuJoCo's default Newton iterations
     tolerance: float = 1e-8  # MuJoCo's default
+    arena_mb: int = 64  # MB of MuJoCo's arena (contacts and constraints). MuJoCo's own size for this model,
+    #                     ~14 MB, ran out on a real object of many hulls held by a closed hand (its contacts
+    #                     were then dropped without an error); a trial that still fills it raises
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -150,7 +153,10 @@ _ALLOWED = {
     "drive_armature": (lambda v: isinstance(v, bool), "True or False"),
     "iterations": (lambda v: _integer(v) and v >= 1, "an integer >= 1"),
     "tolerance": (lambda v: _number(v) and v >= 0, "a number >= 0"),
+    "arena_mb": (lambda v: _integer(v) and 1 <= v <= 4096, "an integer in [1, 4096] (MB)"),
 }
+# MuJoCo's warnings that mean contacts or constraints were dropped: a verdict made so is no verdict
+_FULL = (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
 
 
 # --- hand models, built by MuJoCo from the installed files ------------------------------------------
@@ -284,6 +290,7 @@ class MujocoScene:
         s.option.noslip_iterations = cfg.noslip_iterations
         s.option.iterations = cfg.iterations
         s.option.tolerance = cfg.tolerance
+        s.memory = int(cfg.arena_mb) << 20
         # MuJoCo silently resets a simulation that blows up; a judge must not: the poses stay
         # non-finite and the trial's drift checks fail the grasp.
         s.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
@@ -459,6 +466,10 @@ class MujocoScene:
             q, v = d.qpos[self._qadr], d.qvel[self._vadr]
             d.ctrl[:] = np.clip(kp * (self._targets - q) - kv * v, -fmax, fmax)
             mujoco.mj_step(m, d)
+        if any(d.warning[w].number for w in _FULL):
+            raise RuntimeError(f"MuJoCo ran out of its arena on {self.asset.object_id if self.asset else 'the object'} "
+                               f"(contacts dropped): raise engine_config={{'arena_mb': ...}} above "
+                               f"{self.config.arena_mb}")
         self.n_steps += self.substeps
         d.xfrc_applied[self._obj_body, :3] = 0.0
 
