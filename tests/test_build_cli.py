@@ -3,6 +3,7 @@ locked, owned, finished only by its manifest, built with one set of parameters; 
 user errors give one clear line."""
 import fcntl
 import json
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -185,11 +186,11 @@ def test_shard_without_candidates_says_why(tmp_path, capsys, isolated_library):
     oid = import_mesh(apple, category="fruit", density=800)
     out = tmp_path / "ds"
     assert B.main(["--hands", "panda", "--object-ids", oid, "--grasps-per-object", "1", "--out", str(out)]) == 0
-    why = "the antipodal sampler produced no candidates: the object is 10.0 cm at its thinnest, the panda opens 8.0 cm"
-    err = capsys.readouterr().err
-    assert f"shard {oid}__panda: no grasp: {why}" in err, err
+    why = re.search(r"no grasp: (the antipodal sampler produced no candidates: of \d+ rays into the object none met its far "
+                    r"side within the 7\.4 cm opening \(\d+ met it wider\))", capsys.readouterr().err)  # what its rays measured
+    assert why, "no measured reason in the log"
     card = (out / "README.md").read_text()
-    assert "## Pairs with fewer than 1 grasps" in card and f"| {oid}__panda | 0 | 0 | 0 | {why} |" in card
+    assert "## Pairs with fewer than 1 grasps" in card and f"| {oid}__panda | 0 | 0 | 0 | {why.group(1)} |" in card
 
 
 def _shard_or_die_once(object_id, hand, k, seed, out, params):
