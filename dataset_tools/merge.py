@@ -4,7 +4,8 @@
 
 For datasets built in pieces (other machines, other budgets, a re-judged older build, one hand at a
 time): every object whose shards are finished for all hands in some source is taken (the first source
-that has it wins; an object no single source has for every hand is put together hand by hand), the shards are copied to DST/shards with their own stats (each keeps the parameters it
+that has it wins; an object no single source has for every hand is put together hand by hand; with
+--most each object-hand pair comes from the source whose shard kept the most grasps), the shards are copied to DST/shards with their own stats (each keeps the parameters it
 was built with), and DST is finalised like a build: conversations, bounds, stats, card, manifest.
 The merge does not re-judge: merge only folders judged by the same test (`dataset_tools.rejudge`).
 --hands: the hands DST holds (an object is taken when its shards of these hands are finished). DST is
@@ -31,10 +32,14 @@ def complete_objects(src: Path, hands) -> list[str]:
     return sorted(o for o in objects if all(shard_name(o, h) in done for h in hands))
 
 
-def pick_shards(sources: list[Path], hands) -> dict[str, dict[str, Path]]:
+def pick_shards(sources: list[Path], hands, most: bool = False) -> dict[str, dict[str, Path]]:
     """{object: {hand: source}}: an object finished for all hands in one source comes whole from the first
     such source; one finished in none of them alone is put together from several (each hand from the first
-    source that has it: a dataset built hand by hand); an object some hand has in no source is left out."""
+    source that has it: a dataset built hand by hand); an object some hand has in no source is left out.
+    `most`: each (object, hand) from the source whose finished shard kept the most grasps (ties: the first),
+    e.g. a second build of the pairs a first one left short."""
+    if most:
+        return _most_kept(sources, hands)
     out: dict[str, dict[str, Path]] = {}
     for src in sources:
         for o in complete_objects(src, hands):
@@ -47,14 +52,28 @@ def pick_shards(sources: list[Path], hands) -> dict[str, dict[str, Path]]:
     return dict(sorted(out.items()))
 
 
-def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0) -> dict:
+def _most_kept(sources: list[Path], hands) -> dict[str, dict[str, Path]]:
+    kept: dict[tuple[str, str], tuple[int, Path]] = {}
+    for src in sources:
+        for p in (src / "shards").glob("*.json"):
+            o, _, h = p.stem.partition("__")
+            if h not in hands:
+                continue
+            n = json.loads(p.read_text())["n_kept"]
+            if (o, h) not in kept or n > kept[(o, h)][0]:
+                kept[(o, h)] = (n, src)
+    objects = sorted({o for o, _ in kept})
+    return {o: {h: kept[(o, h)][1] for h in hands} for o in objects if all((o, h) in kept for h in hands)}
+
+
+def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0, most: bool = False) -> dict:
     from mg_env.cache import atomic_write_json
 
     out = Path(out)
     (out / "shards").mkdir(parents=True, exist_ok=True)
     remove_stale_temp_files(out / "shards")  # of a killed merge (the caller holds DST's lock)
     taken: dict[str, str | dict[str, str]] = {}
-    picked = pick_shards(list(map(Path, sources)), hands)
+    picked = pick_shards(list(map(Path, sources)), hands, most)
     for o, where in picked.items():
         for h, src in where.items():  # the rows first (atomically), the .json last: it marks the shard finished
             raw = shard_path(src, o, h, ".json").read_bytes()
@@ -70,8 +89,9 @@ def merge(sources: list[str | Path], out: str | Path, hands=HANDS, seed: int = 0
     if not taken:
         raise ValueError(f"merge: no object is finished for all hands {list(hands)} in the sources")
     objects = sorted(taken)
-    request = {"hands": list(hands), "objects": objects, "seed": seed, "merged_from": sorted({str(src) for where in picked.values() for src in where.values()}),
-               "object_sources": taken}
+    request = {"hands": list(hands), "objects": objects, "seed": seed,
+               "merged_from": sorted({str(src) for where in picked.values() for src in where.values()}),
+               "object_sources": taken, **({"most": True} if most else {})}
     atomic_write_json(out / BUILD_FILE, request)
     return finalize(out, objects, list(hands), seed, request=request)
 
@@ -84,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="the merged dataset's folder: new, empty, or a dataset of this tool")
     ap.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the conversations")
     ap.add_argument("--hands", nargs="+", default=list(HANDS), help="hands of the merged dataset")
+    ap.add_argument("--most", action="store_true",
+                    help="each (object, hand) from the source whose shard kept the most grasps (ties: the first)")
     a = ap.parse_args(argv)
     from mg_env.hands import HANDS as KNOWN
 
@@ -97,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     _check_out(Path(a.out))
     make_folder(a.out)
     with folder_lock(Path(a.out), "merge"):
-        stats = merge(a.sources, a.out, hands=hands, seed=a.seed)
+        stats = merge(a.sources, a.out, hands=hands, seed=a.seed, most=a.most)
     print(json.dumps(stats["per_hand"], indent=1))
     return 0
 

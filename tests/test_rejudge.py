@@ -103,6 +103,28 @@ def test_merge_puts_an_object_together_from_sources_built_hand_by_hand(tmp_path)
     assert {g.object_id for g in load_dataset(tmp_path / "dst2").grasps} == {"mug_000"}
 
 
+def test_merge_most_takes_each_pair_from_the_shard_that_kept_most(tmp_path):
+    from dataset_tools.merge import merge
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(FIXTURE, a)
+    shutil.copytree(FIXTURE, b)
+    # a: its Panda mug_000 shard "kept" none (an unlucky first build); b: only that pair, as built
+    path = a / "shards" / "mug_000__panda.json"
+    stats = json.loads(path.read_text())
+    path.write_text(json.dumps({**stats, "n_kept": 0}))
+    (a / "shards" / "mug_000__panda.parquet").unlink(missing_ok=True)
+    for p in (b / "shards").glob("*.json"):
+        if p.stem != "mug_000__panda":
+            p.unlink()
+    assert stats["n_kept"] > 0
+    from dataset_tools.merge import pick_shards
+
+    assert pick_shards([a, b], ("allegro", "shadow", "panda"))["mug_000"]["panda"] == a  # first source wins
+    picked = pick_shards([a, b], ("allegro", "shadow", "panda"), most=True)
+    assert picked["mug_000"] == {"allegro": a, "shadow": a, "panda": b} and set(picked["cube_6cm"].values()) == {a}
+
+
 def test_a_second_rejudge_into_one_folder_is_refused(tmp_path, capsys):
     import fcntl
 
