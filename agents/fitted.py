@@ -10,6 +10,11 @@ nearest distinct training grasps; any other agent gives its one `act`. Each prop
 that raises a proposal's cloud penetration is discarded). `rank="before"` (default): the proposal of lowest
 `fit_cost` on the cloud is fitted and returned; `rank="after"`: every proposal is fitted and the fitted
 grasp of lowest `fit_cost` is returned (the base's order breaks ties).
+
+A base that predicts where its fingers touch (a graspllm checkpoint trained with contact tokens: its
+`contact_regions(obs)` after `act`) gives the fit its targets: each finger it predicts to touch is pulled onto
+the cloud points of its predicted point token, the fingers it predicts to touch nothing are not pulled
+(`contacts=False`: the plain fit, every finger within reach pulled onto the nearest cloud point).
 """
 from __future__ import annotations
 
@@ -41,20 +46,32 @@ def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
     return [base.act(obs)]
 
 
+def contact_targets(base: Agent, obs: dict, proposals: list[Grasp]) -> list[dict[str, np.ndarray]] | None:
+    """The base's predicted contact regions of its one proposal ({finger: (k, 3) cloud points}, the targets
+    `fit_grasps` takes), or None where it predicts no contacts (they describe its last `act` only)."""
+    if len(proposals) != 1 or not hasattr(base, "contact_regions") or not getattr(base, "last_contacts", None):
+        return None
+    return [base.contact_regions(obs)]
+
+
 @register_agent("fitted")
 class Fitted(Agent):
     """A base agent's proposals ranked and fitted on the observed cloud. Options: base (agent name),
     base_args (its options, a dict), base_checkpoint (its folder), n_candidates (8, >= 1: proposals
     per grasp, where the base can give several), rank ("before": rank the proposals, fit the best;
-    "after": fit every proposal, rank the fitted ones; see RANKS)."""
+    "after": fit every proposal, rank the fitted ones; see RANKS), contacts (True: a base that predicts its
+    fingers' contacts gives the fit their regions as targets; False: the plain fit)."""
 
     def __init__(self, base: Agent | str = "retrieval", base_args: dict | None = None,
-                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, rank: str = "before"):
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, rank: str = "before",
+                 contacts: bool = True):
         if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"fitted agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
         if rank not in RANKS:
             raise ValueError(f"fitted agent: rank must be one of {list(RANKS)}, got {rank!r}")
-        self.rank = rank
+        if not isinstance(contacts, bool):
+            raise ValueError(f"fitted agent: contacts must be true or false, got {contacts!r}")
+        self.rank, self.contacts = rank, contacts
         if base_args is not None and not isinstance(base_args, dict):
             raise ValueError(f"fitted agent: base_args must be a dict of the base's options, got {base_args!r}")
         if isinstance(base, str):
@@ -62,7 +79,7 @@ class Fitted(Agent):
         self.base, self.n_candidates = base, int(n_candidates)
         self.hands = base.hands
         self.name = f"{base.name}+fit"
-        self.counts = {"grasps": 0, "candidates": 0, "fitted": 0, "kept_proposal": 0}
+        self.counts = {"grasps": 0, "candidates": 0, "fitted": 0, "kept_proposal": 0, "contact_targeted": 0}
         self.t_fit = 0.0
         self.seed(0)
 
@@ -76,15 +93,17 @@ class Fitted(Agent):
     def act(self, obs: dict) -> Grasp:
         pts, nrm = np.asarray(obs["points"]), np.asarray(obs["normals"])
         proposals = candidates(self.base, obs, self.n_candidates)
+        targets = contact_targets(self.base, obs, proposals) if self.contacts else None
         t0 = time.process_time()
         props = [best_fit(proposals, pts)] if self.rank == "before" else proposals
-        fitted = fit_grasps(props, pts, nrm)
+        fitted = fit_grasps(props, pts, nrm, targets)
         best = best_fit(fitted, pts)
         self.t_fit += time.process_time() - t0
         self.counts["grasps"] += 1
         self.counts["candidates"] += len(proposals)
         self.counts["fitted"] += len(props)
         self.counts["kept_proposal"] += sum(f is p for f, p in zip(fitted, props))  # fits the never-worse rule refused
+        self.counts["contact_targeted"] += targets is not None
         return best
 
     def stats(self) -> dict:

@@ -158,3 +158,48 @@ def test_retrieval_proposes_its_k_nearest_transfers(cube):
     assert len(props) == 3 and len({tuple(p.to_vector()) for p in props}) == 3
     g = agent.act(obs)
     assert g.hand == "panda" and agent.counts["candidates"] == 3 and agent.counts["fitted"] == 1  # rank="before"
+
+
+def test_fitted_contact_model_pulls_onto_its_predicted_regions(cube):
+    """A base that predicts its fingers' contacts (a contact-token graspllm) gives the fit those regions as
+    targets: the fitted grasp is fit_grasps' with them (not the plain fit), the targeted finger ends nearer its
+    region than in the proposal, the cloud penetration does not rise and the joints stay within limits."""
+    from agents.graspllm.agent import GraspLLMAgent
+    from agents.graspllm.config import get_config
+    from agents.graspllm.model import GraspLLM
+    from mg_env.datasets import load_dataset
+
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the fixture predates recorded geometry: irrelevant here
+        bounds = load_dataset(FIXTURE).bounds
+    model = GraspLLM(get_config("tiny", contact_tokens=True), bounds)
+    pts, nrm = cube
+    obs = {"points": pts, "normals": nrm, "scale": np.array([np.linalg.norm(pts, axis=1).max()], np.float32),
+           "hand": "panda", "object": "cube_6cm", "instruction": "pick it up"}
+    base = GraspLLMAgent(model=model)
+    steered = {"left": [0.0, 0.03, 0.0], "right": "none"}  # the left finger onto the cube's +y face
+    base.act = lambda o: GraspLLMAgent.act(base, o, contacts=steered)
+    agent = make_agent("fitted", base=base)
+    g = agent.act(obs)
+    proposal = Grasp.from_vector("panda", base.model.grasp_with_contacts(
+        pts, obs["scale"], base.question(obs, "panda"), "panda", contacts=steered)[0])
+    regions = base.contact_regions(obs)
+    assert set(regions) == {"left"} and agent.counts["contact_targeted"] == 1
+    (want,) = fit_grasps([proposal], pts, nrm, targets=[regions])
+    (plain,) = fit_grasps([proposal], pts, nrm)
+    np.testing.assert_allclose(g.to_vector(), want.to_vector())
+    assert not np.allclose(g.to_vector(), plain.to_vector())
+
+    def gap(grasp):
+        return np.linalg.norm(_finger_points(grasp, grasp.spec.fingers["left"])[:, None] - regions["left"][None], axis=-1).min()
+
+    assert gap(g) < gap(proposal), (gap(proposal), gap(g))
+    assert depth_cm(g, pts) <= depth_cm(proposal, pts)
+    lim = get_hand("panda").joint_limits
+    assert np.all(g.joints >= lim[:, 0]) and np.all(g.joints <= lim[:, 1])
+    plain_agent = make_agent("fitted", base=base, contacts=False)
+    np.testing.assert_allclose(plain_agent.act(obs).to_vector(), plain.to_vector())
+    assert plain_agent.counts["contact_targeted"] == 0
+    with pytest.raises(ValueError, match="contacts must be true or false"):
+        make_agent("fitted", base=base, contacts="yes")
