@@ -3,6 +3,7 @@ import hashlib
 import importlib.metadata
 import json
 import subprocess
+import warnings
 from collections import Counter
 from pathlib import Path
 
@@ -326,3 +327,33 @@ def test_real_object_steps_in_the_env():
     assert info["object_mass"] == pytest.approx(R.pinned()["real_ketchup"]["mass_g"] / 1000, rel=1e-3)
     assert reward == 1.0, info["failure"]
     env.close()
+
+
+V3 = Path(__file__).parents[1] / "datasets" / "multigraspset_v3"
+
+
+@pytest.mark.slow  # the first load regenerates v3's conversations (not in git) from its grasps
+def test_v3_is_v2_plus_the_real_set(monkeypatch):
+    """v3 = v2's grasps + grasps on the real set, each held in the single trial and in all 8 perturbed trials
+    and judged by MuJoCo too; counts per source, splits and checksums as the card and manifest say."""
+    from mg_env.datasets import DATASET_FILES, file_digest, load_dataset
+
+    _derived()
+    monkeypatch.chdir(V3.parents[1])
+    monkeypatch.delenv("MG_ENV_DATASETS", raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every object's geometry is the one the labels were made with
+        v3 = load_dataset("multigraspset_v3")
+    manifest = json.loads((V3 / "manifest.json").read_text())
+    for name in DATASET_FILES:
+        assert file_digest(V3 / name) == manifest["files"][name], name
+    assert len(v3.grasps) == manifest["counts"]["grasps"] and len(v3.conversations) == manifest["counts"]["conversations"]
+    v2 = {g.grasp_id for g in load_dataset("multigraspset_v2").grasps}
+    real = [g for g in v3.grasps if g.grasp_id not in v2]
+    assert v2 <= {g.grasp_id for g in v3.grasps} and real
+    assert {O.source_of(g.object_id) for g in real} == {"real"}
+    assert all(g.robustness == 1.0 and g.cross_check == "mujoco" for g in real)
+    assert all(g.split == O.split_of(g.object_id) for g in real)
+    sources = json.loads((V3 / "stats.json").read_text())["sources"]
+    assert {h: c["grasps"] for h, c in sources["real"]["hands"].items()} == Counter(g.hand for g in real)
+    assert {g.object_id for g in real if g.split == "test"} <= set(O.list_objects(split="test", source="real"))
