@@ -310,8 +310,7 @@ def test_contact_decoder_with_cache_matches_full_forward(untrained_contacts):
     with torch.no_grad():
         h, _ = m.hidden(m.embed(torch.tensor([ids]), tokens, s))
     at_fingers = h[0, P:P + 2 * K:2]  # the hidden state at each <finger:f> predicts its entry
-    pe = m.adaptor(tokens).expand(K, -1, -1)
-    assert (m.contact_logits(at_fingers, pe).argmax(-1) - 1).tolist() == entries
+    assert (m.contact_logits(at_fingers, tokens.expand(K, -1, -1)).argmax(-1) - 1).tolist() == entries
     assert np.array_equal(m.bin_logits(h[0, P + 2 * K - 1:-1]).argmax(-1).numpy(), bins)
     # the one-pass head reads the last entry's state
     par = m.decode_bins(tokens, s, "Grasp it.", "shadow", "parallel")
@@ -489,3 +488,24 @@ def test_checkpoints_without_the_switch_load_as_the_paper_model(trained, tmp_pat
     for hand in HANDS:
         o = obs_of("cube_6cm", hand)
         assert np.array_equal(a.act(o).to_vector(), b.act(o).to_vector()) and b.last_contacts == {}
+
+
+def test_standardised_tokens_keep_what_tells_an_objects_tokens_apart(ds):
+    """The frozen encoder's tokens are one shared vector plus a ~1 % residual: standardised over the object's
+    tokens, each channel has mean 0 and spread 1 and keeps the residual's order; a model with the switch feeds
+    the adaptor those (a model without it the raw tokens, as every earlier checkpoint)."""
+    from agents.graspllm.model import standardise_tokens
+
+    g = torch.Generator().manual_seed(0)
+    t = 15.0 + 0.01 * torch.randn(2, 16, 8, generator=g)
+    z = standardise_tokens(t)
+    assert torch.allclose(z.mean(-2), torch.zeros(2, 8), atol=1e-4) and torch.allclose(z.std(-2), torch.ones(2, 8), atol=1e-3)
+    assert torch.equal(z.argsort(-2), t.argsort(-2))
+    raw = GraspLLM(get_config("tiny", **TINY_CONTACTS), ds.bounds)
+    std = GraspLLM(get_config("tiny", standardise_tokens=True, **TINY_CONTACTS), ds.bounds)
+    std.load_state_dict(raw.state_dict())
+    ids = torch.tensor([[POINT_SLOT] * raw.encoder.cfg.n_groups])
+    tok = 15.0 + 0.01 * torch.randn(1, raw.encoder.cfg.n_groups, raw.encoder.cfg.width, generator=g)
+    with torch.no_grad():
+        a, b = raw.embed(ids, tok, torch.ones(1)), std.embed(ids, tok, torch.ones(1))
+    assert b[0].std(0).mean() > 10 * a[0].std(0).mean()  # the LLM now reads 64 different tokens, not near-copies

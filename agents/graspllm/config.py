@@ -27,6 +27,10 @@ class GraspLLMConfig:
     # grasp writes, after <hand:X>, one entry per finger of the hand (<finger:f> forced, then <point:i> = the point
     # token it touches or <point:none>) before its bins; False (default, and every checkpoint trained before the
     # switch: its config.json has no such key) is the paper's sequence
+    standardise_tokens: bool = False  # the adaptor reads each point token standardised over its object's tokens
+    # (model.standardise_tokens): the frozen encoder's tokens differ by ~0.6 % of their norm, so the LLM reads 64
+    # near-copies of one vector; False (default, every checkpoint before the switch) reads them raw, as the paper
+    pointer_dim: int = 64  # contact pointer's query / key width (like parallel_dim): 64 FPS tokens to tell apart
     adaptor_hidden: int = 0  # 0 = the LLM width (LLaVA-1.5's 2-layer MLP projector)
     parallel_dim: int = 64  # width of the one-pass decoder's per-dimension queries / bin codes
     lora_rank: int = 16  # LoRA on all attention + MLP projections in stage 2 (0 = no LoRA: adaptor only)

@@ -43,6 +43,19 @@ def repo_path(p: str) -> Path:
     return Path(p)
 
 
+TOKEN_STD_EPS = 1e-4  # floor of a channel's spread over an object's tokens: the frozen encoder's tokens differ by
+#                       ~0.6 % of their norm (a residual of ~0.09 on a shared ~15.4 vector, i.e. ~0.006 per channel),
+#                       so 1e-4 keeps the channels that vary and does not blow up the ones that do not
+
+
+def standardise_tokens(tokens: torch.Tensor) -> torch.Tensor:
+    """(..., G, C) -> each channel standardised over the object's G tokens. The frozen encoder's tokens share
+    one large vector (its final LayerNorm's bias) and differ only by a small residual: this keeps the residual,
+    where the tokens say which part of the object they are."""
+    mean = tokens.mean(-2, keepdim=True)
+    return (tokens - mean) / tokens.std(-2, keepdim=True).clamp_min(TOKEN_STD_EPS)
+
+
 TINY_ENCODER = EncoderConfig(n_points=256, n_groups=16, group_size=16, width=32, depth=1, heads=2)
 
 
@@ -79,6 +92,12 @@ class GraspLLM(nn.Module):
             self.dim_offset[h], n = n, n + self.binner.dim(h)
         self.par_query = nn.Linear(H, n * cfg.parallel_dim)
         self.par_codes = nn.Parameter(torch.randn(cfg.n_bins, cfg.parallel_dim) / cfg.parallel_dim ** 0.5)
+        if cfg.contact_tokens:  # the contact pointer: a query from the LLM's state, a key per point token
+            # (its frozen encoder feature standardised over the object's tokens: `standardise_tokens`), both
+            # layer-normed so that the scores start at O(1) and differ between tokens (h . adaptor embedding
+            # did not: over a batch of v2 val entries its spread over the 64 tokens was 0.03 against 0.3 of the rows)
+            self.ptr_query = nn.Sequential(nn.LayerNorm(H), nn.Linear(H, cfg.pointer_dim))
+            self.ptr_key = nn.Sequential(nn.LayerNorm(encoder.cfg.width), nn.Linear(encoder.cfg.width, cfg.pointer_dim))
         self.has_lora = False
 
     # --- parts -------------------------------------------------------------------------------------
@@ -89,8 +108,9 @@ class GraspLLM(nn.Module):
 
     def head_params(self) -> list[nn.Parameter]:
         """Stage 1's trainable set: adaptor, scale MLP, special-token rows, one-pass decoder head."""
+        ptr = [*self.ptr_query.parameters(), *self.ptr_key.parameters()] if self.cfg.contact_tokens else []
         return [*self.adaptor.parameters(), *self.scale_mlp.parameters(), *self.new_emb.parameters(),
-                *self.par_query.parameters(), self.par_codes]
+                *self.par_query.parameters(), self.par_codes, *ptr]
 
     def _number_token_ids(self) -> tuple[list[int], int]:
         pieces = [self.fmt.text(str(d)) for d in range(10)] + [self.fmt.text(" ")]
@@ -114,7 +134,8 @@ class GraspLLM(nn.Module):
         k = ids - (self.vocab.point0 + 1)  # <point:i> -> i
         at_point = (k >= 0) & (k < self.vocab.n_points)
         if slot.any() or at_point.any():
-            p = self.adaptor(points)  # (B, G, H); every row has exactly G slots, in order
+            p = self.adaptor(standardise_tokens(points) if self.cfg.standardise_tokens else points)  # (B, G, H)
+            # every row has exactly G slots, in order
             if slot.any():
                 x = x.masked_scatter(slot[..., None], p[slot.any(1)].to(x.dtype))
             if at_point.any():  # a contact entry carries the point token it names: its row + that token's embedding
@@ -133,14 +154,16 @@ class GraspLLM(nn.Module):
         b0 = self.vocab.bin0 - self.vocab.base_vocab
         return h @ self.new_emb.weight[b0:b0 + self.vocab.n_bins].T
 
-    def contact_logits(self, h: torch.Tensor, point_emb: torch.Tensor) -> torch.Tensor:
-        """h (N, H), the point tokens' adaptor embeddings of each row's object (N, G, H) -> (N, G + 1): class
-        0 = <point:none>, class i + 1 = point token i. A pointer: the logit of <point:i> is h . (its row +
-        point token i's embedding), so a contact can be learned as "the token that looks like this part",
-        which a row per index alone cannot (the index of a place differs between objects: FPS order)."""
+    def contact_logits(self, h: torch.Tensor, point_tokens: torch.Tensor) -> torch.Tensor:
+        """h (N, H), the frozen encoder tokens of each row's object (N, G, C) -> (N, G + 1): class 0 =
+        <point:none>, class i + 1 = point token i. A pointer: the logit of <point:i> is its row's score plus
+        the scaled dot product of a query of h with a key of point token i's feature, so a contact can be
+        learned as "the token that looks like this part", which a row per index alone cannot (the index of
+        a place differs between objects: FPS order)."""
         c0 = self.vocab.point0 - self.vocab.base_vocab
         static = h @ self.new_emb.weight[c0:c0 + self.vocab.n_contact].T
-        pointer = torch.einsum("nh,ngh->ng", h, point_emb)
+        q, k = self.ptr_query(h), self.ptr_key(standardise_tokens(point_tokens))
+        pointer = torch.einsum("nd,ngd->ng", q, k) / self.cfg.pointer_dim ** 0.5
         return static + F.pad(pointer, (1, 0))
 
     def new_tokens(self, ids: list[int]) -> torch.Tensor:
@@ -175,9 +198,10 @@ class GraspLLM(nn.Module):
             terms.append(F.cross_entropy(bl, target, reduction="sum"))
             stats["bin_acc"] = float((bl.argmax(-1) == target).float().mean())
         if is_con.any():
-            cl = self.contact_logits(h[is_con], self.adaptor(batch["points"])[is_con.nonzero()[:, 0]])
+            cl = self.contact_logits(h[is_con], batch["points"][is_con.nonzero()[:, 0]])
             target = lab[is_con] - self.vocab.point0
             terms.append(F.cross_entropy(cl, target, reduction="sum"))
+            stats["contact_ce"] = terms[-1].item() / len(target)
             stats["contact_acc"] = float((cl.argmax(-1) == target).float().mean())
             stats["contact_n"] = int(is_con.sum())
         ce = torch.stack(terms).sum() / max(int(txt.sum() + is_bin.sum() + is_con.sum()), 1)
@@ -278,12 +302,12 @@ class GraspLLM(nn.Module):
         forced = forced if forced is not None else [None] * len(fingers)
         if len(forced) != len(fingers):
             raise ValueError(f"{hand}: {len(forced)} forced contact entries for its {len(fingers)} fingers")
-        out, pe = [], self.adaptor(tokens)
+        out = []
         feed = lambda ids: self.embed(torch.tensor([ids]), tokens, torch.ones(1))  # no <scale> among them
         for f, c in zip(fingers, forced):
             h, cache = self.hidden(feed(pending + [self.vocab.finger(f)]), cache=cache)
             if c is None:
-                c = int(self._pick(self.contact_logits(h[:, -1], pe), temperature, generator)[0]) - 1
+                c = int(self._pick(self.contact_logits(h[:, -1], tokens), temperature, generator)[0]) - 1
             out.append(int(c))
             pending = [self.vocab.contact(int(c))]
         h, cache = self.hidden(feed(pending), cache=cache)
@@ -406,7 +430,7 @@ class GraspLLM(nn.Module):
 
     # --- saving ------------------------------------------------------------------------------------
     def trainable_state(self) -> dict[str, torch.Tensor]:
-        keep = ("adaptor.", "scale_mlp.", "new_emb.", "par_query.", "par_codes")
+        keep = ("adaptor.", "scale_mlp.", "new_emb.", "par_query.", "par_codes", "ptr_query.", "ptr_key.")
         sd = {k: v for k, v in self.state_dict().items() if k.startswith(keep) or "lora_" in k}
         if self.cfg.llm == "tiny":  # a tiny LM is built from a config: its (random) base weights travel too
             sd.update({k: v for k, v in self.state_dict().items() if k.startswith("llm.") and "lora_" not in k})

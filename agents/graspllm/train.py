@@ -83,11 +83,13 @@ def evaluate(model: GraspLLM, seqs: list, cache: dict, bs: int) -> dict:
         tot["par_hits"] += st.get("par_hits", 0)
         tot["par_n"] += st.get("par_n", 0)
         tot["con_hits"] += st.get("contact_acc", 0.0) * st.get("contact_n", 0)
+        tot["con_ce"] = tot.get("con_ce", 0.0) + st.get("contact_ce", 0.0) * st.get("contact_n", 0)
         tot["con_n"] += st.get("contact_n", 0)
     out = {"val_ce": tot["ce"] / tot["n"], "val_bin_acc": tot["bin_acc"] / tot["n"],
            "val_parallel_bin_acc": tot["par_hits"] / max(tot["par_n"], 1), "val_conversations": tot["n"]}
     if tot["con_n"]:  # contact tokens: teacher-forced accuracy of the contact entries
         out["val_contact_acc"] = tot["con_hits"] / tot["con_n"]
+        out["val_contact_ce"] = tot["con_ce"] / tot["con_n"]  # nats per entry; uniform over G + 1: log(65) = 4.17
     return out
 
 
