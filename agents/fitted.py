@@ -103,7 +103,7 @@ class Fitted(Agent):
         self.counts["candidates"] += len(proposals)
         self.counts["fitted"] += len(props)
         self.counts["kept_proposal"] += sum(f is p for f, p in zip(fitted, props))  # fits the never-worse rule refused
-        self.counts["contact_targeted"] += targets is not None
+        self.counts["contact_targeted"] += bool(targets and targets[0])  # at least one finger pulled onto its region
         return best
 
     def stats(self) -> dict:
