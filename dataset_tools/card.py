@@ -135,7 +135,7 @@ def part_counts(rows: list[dict], shard_stats: list[dict], parts: dict[str, list
     return out
 
 
-def source_counts(rows: list[dict], shard_stats: list[dict], hands: list[str], k: int) -> dict:
+def source_counts(shard_stats: list[dict], k: int) -> dict:
     """Per object source (mg_env.objects.source_of): objects, and per hand grasps, tested candidates,
     acceptance and the pairs short of k grasps."""
     from mg_env.objects import source_of
@@ -163,7 +163,7 @@ def card_stats(rows: list[dict], shard_stats: list[dict], parts: dict[str, list[
     return {"k": k, "categories": sorted({r["category"] for r in rows}), "quality": quality(rows, hands),
             "build_time": build_time(shard_stats, hands), "short_shards": short,
             "splits": split_counts(rows, hands), "parts": part_counts(rows, shard_stats, parts),
-            "sources": source_counts(rows, shard_stats, hands, k)}
+            "sources": source_counts(shard_stats, k)}
 
 
 # --- the long lists: rows of pairs.csv / parts.csv -------------------------------------------------

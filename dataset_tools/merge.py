@@ -26,8 +26,13 @@ from .build import BUILD_FILE, _check_out, _unique, check_shard, finalize, shard
 HANDS = ("allegro", "shadow", "panda")
 
 
-def complete_objects(src: Path, hands) -> list[str]:
-    done = {p.stem for p in (src / "shards").glob("*.json")}
+def finished_shards(src: Path) -> set[str]:
+    """Names of the shards `src` has finished (their .json is written last)."""
+    return {p.stem for p in (src / "shards").glob("*.json")}
+
+
+def complete_objects(src: Path, hands, done: set[str] | None = None) -> list[str]:
+    done = finished_shards(src) if done is None else done
     objects = {name.partition("__")[0] for name in done}
     return sorted(o for o in objects if all(shard_name(o, h) in done for h in hands))
 
@@ -41,10 +46,10 @@ def pick_shards(sources: list[Path], hands, most: bool = False) -> dict[str, dic
     if most:
         return _most_kept(sources, hands)
     out: dict[str, dict[str, Path]] = {}
+    done = {src: finished_shards(src) for src in sources}
     for src in sources:
-        for o in complete_objects(src, hands):
+        for o in complete_objects(src, hands, done[src]):
             out.setdefault(o, {h: src for h in hands})
-    done = {src: {p.stem for p in (src / "shards").glob("*.json")} for src in sources}
     for o in sorted({name.partition("__")[0] for names in done.values() for name in names} - set(out)):
         where = {h: next((src for src in sources if shard_name(o, h) in done[src]), None) for h in hands}
         if all(where.values()):

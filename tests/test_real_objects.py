@@ -168,7 +168,7 @@ def test_the_card_counts_each_object_source():
     stats = [{"object_id": "mug_000", "hand": "panda", "n_kept": 8, "n_tested": 10},
              {"object_id": "real_bowl", "hand": "panda", "n_kept": 2, "n_tested": 20},
              {"object_id": "real_milk", "hand": "panda", "n_kept": 8, "n_tested": 12}]
-    src = source_counts([], stats, ["panda"], k=8)
+    src = source_counts(stats, k=8)
     assert src["procedural"] == {"objects": 1, "hands": {"panda": {"grasps": 8, "tested": 10, "pairs": 1, "short": 0,
                                                                   "acceptance": 0.8}}}
     assert src["real"]["objects"] == 2 and src["real"]["hands"]["panda"]["short"] == 1
