@@ -179,7 +179,7 @@ def test_fitted_contact_model_pulls_onto_its_predicted_regions(cube):
            "hand": "panda", "object": "cube_6cm", "instruction": "pick it up"}
     base = GraspLLMAgent(model=model)
     steered = {"left": [0.0, 0.03, 0.0], "right": "none"}  # the left finger onto the cube's +y face
-    base.act = lambda o: GraspLLMAgent.act(base, o, contacts=steered)
+    base.propose = lambda o, n: GraspLLMAgent.propose(base, o, n, contacts=steered)  # what the wrapper asks for
     agent = make_agent("fitted", base=base)
     g = agent.act(obs)
     proposal = Grasp.from_vector("panda", base.model.grasp_with_contacts(

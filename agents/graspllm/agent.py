@@ -10,6 +10,12 @@ A checkpoint trained with contact tokens first writes, per finger, the point tok
 or an (x, y, z) object-frame point, mapped to the nearest token) and the model fills the rest. After each
 `act`, `agent.last_contacts` holds {finger: point-token index or None}; `agent.contact_regions(obs)` gives the
 cloud points of those tokens ({finger: (k, 3)}, the targets `agents.fitting.fit_grasps` takes).
+
+A checkpoint trained with a retrieved context (`context_k` > 0, agents.graspllm.context) first looks up the
+k nearest train grasps of the hand in its index (`context_data`, the train split of the dataset it names;
+`context_data=DIR` points it at another one, e.g. one that holds the real train objects) and corrects the
+first. `propose(obs, n)` gives n candidates (`agents.fitted` ranks them): candidate i reads the neighbours
+i .. i + k - 1, so each corrects a different transfer.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ def object_name(object_id: str) -> str:
 @register_agent("graspllm")
 class GraspLLMAgent(Agent):
     def __init__(self, checkpoint: str | Path | None = None, decode: str = "ar", temperature: float = 0.0,
-                 threads: int | None = None, model: GraspLLM | None = None):
+                 threads: int | None = None, model: GraspLLM | None = None, context_data: str | None = None):
         if decode not in ("ar", "parallel"):
             raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
         if threads:
@@ -47,6 +53,13 @@ class GraspLLMAgent(Agent):
         self.gen = torch.Generator().manual_seed(0)
         self._cpu, self._n = 0.0, 0
         self.last_contacts: dict[str, int | None] = {}
+        self.context = None
+        if self.model.cfg.context_k:
+            from .context import Context
+
+            self.context = Context(context_data or self.model.cfg.context_data, self.model.cfg.context_k)
+        elif context_data:
+            raise ValueError("context_data: this checkpoint was trained without a retrieved context (context_k = 0)")
 
     def seed(self, seed: int) -> None:
         super().seed(seed)
@@ -58,14 +71,27 @@ class GraspLLMAgent(Agent):
 
     def act(self, obs: dict, contacts: dict | None = None) -> Grasp:
         """One grasp; `contacts` steers a contact-token model ({finger: index | "none" | (x, y, z)})."""
+        return self.propose(obs, 1, contacts)[0]
+
+    def propose(self, obs: dict, n: int, contacts: dict | None = None) -> list[Grasp]:
+        """n grasps for `obs`; only a retrieved-context model gives more than one (module docstring): for the
+        others every call reads the same prompt, so `agents.fitted` gets their one `act`."""
         hand = self.check_hand(hand_of(obs))
         c0 = time.process_time()
-        v, self.last_contacts = self.model.grasp_with_contacts(
-            obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode, contacts=contacts,
-            temperature=self.temperature, generator=self.gen)
+        k = self.model.cfg.context_k
+        windows = [None]
+        if self.context is not None:
+            near = self.context.vectors({**obs, "hand": hand}, max(int(n), 1) + k - 1)
+            windows = [near[i:i + k] for i in range(len(near) - k + 1)][:max(int(n), 1)]
+        out = []
+        for ctx in windows:
+            v, self.last_contacts = self.model.grasp_with_contacts(
+                obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode, contacts=contacts,
+                temperature=self.temperature, generator=self.gen, context=ctx)
+            out.append(Grasp.from_vector(hand, np.asarray(v)))
         self._cpu += time.process_time() - c0
         self._n += 1
-        return Grasp.from_vector(hand, np.asarray(v))
+        return out
 
     def contact_regions(self, obs: dict) -> dict[str, np.ndarray]:
         """{finger: (k, 3) object-frame cloud points} of the point tokens the last `act` on `obs` touched."""

@@ -30,6 +30,11 @@ class GraspLLMConfig:
     standardise_tokens: bool = False  # the adaptor reads each point token standardised over its object's tokens
     # (model.standardise_tokens): the frozen encoder's tokens differ by ~0.6 % of their norm, so the LLM reads 64
     # near-copies of one vector; False (default, every checkpoint before the switch) reads them raw, as the paper
+    context_k: int = 0  # issue 25 item 3 (beyond the paper): the prompt carries the k nearest train grasps of the hand
+    # (retrieval's neighbours carried to the observed object, never from its own object: agents.graspllm.context), and
+    # the answer's bins are a correction of the first of them; 0 (default, every earlier checkpoint) is the paper's prompt.
+    # 2: the nearest transfer to correct plus a second opinion, for ~2 x D more prompt tokens (D = 7 to 30)
+    context_data: str = ""  # the dataset whose TRAIN split is the context's index ("" = the training data)
     pointer_dim: int = 64  # contact pointer's query / key width (like parallel_dim): 64 FPS tokens to tell apart
     adaptor_hidden: int = 0  # 0 = the LLM width (LLaVA-1.5's 2-layer MLP projector)
     parallel_dim: int = 64  # width of the one-pass decoder's per-dimension queries / bin codes

@@ -124,19 +124,38 @@ class Formatter:
     """Builds training sequences and inference prompts with one tokenizer, vocab, binner and flags."""
 
     def __init__(self, tok, vocab: Vocab, binner: GraspBinner, n_point_tokens: int,
-                 hand_token: bool = True, scale_token: bool = True, bin_tokens: bool = True):
+                 hand_token: bool = True, scale_token: bool = True, bin_tokens: bool = True, context_k: int = 0):
         self.tok, self.vocab, self.binner, self.G = tok, vocab, binner, n_point_tokens
         self.hand_token, self.scale_token, self.bin_tokens = hand_token, scale_token, bin_tokens
         self.contact_tokens = vocab.n_points > 0
+        self.context_k = int(context_k)
+        if self.context_k and not (bin_tokens and hand_token):
+            raise ValueError("context_k > 0 writes the retrieved grasps as hand + bin tokens: it needs "
+                             "bin_tokens=true and hand_token=true")
 
     def text(self, s: str) -> list[int]:
         return list(self.tok.encode(s, add_special_tokens=False)) if s else []
 
-    def user_turn(self, question: str, first: bool) -> list[int]:
+    def user_turn(self, question: str, first: bool, context: list[tuple[str, list]] | None = None) -> list[int]:
+        """`context` (a retrieved-context model): [(hand, [vector, ...])] written after the question as
+        `Nearest train grasps: <hand:h> bins ...` (agents.graspllm.context)."""
         ids = self.text("<|im_start|>user\n")
         if first:
             ids += [POINT_SLOT] * self.G + ([self.vocab.scale] if self.scale_token else [])
-        return ids + self.text(question.replace("<point>", "").strip() + "<|im_end|>\n<|im_start|>assistant\n")
+        ids += self.text(question.replace("<point>", "").strip())
+        if context:
+            ids += self.text(" Nearest train grasps:")
+            for hand, vectors in context:
+                for v in vectors:
+                    ids += [self.vocab.hand(hand)] + [self.vocab.bin(b) for b in self.binner.encode(hand, v)]
+        return ids + self.text("<|im_end|>\n<|im_start|>assistant\n")
+
+    def context_ref(self, hand: str, vectors) -> np.ndarray:
+        """The bins an answer's correction is relative to: the first retrieved grasp's."""
+        if not vectors or len(vectors) != self.context_k:
+            raise ValueError(f"a model with context_k={self.context_k} needs {self.context_k} retrieved {hand} "
+                             f"grasps, got {0 if not vectors else len(vectors)}")
+        return self.binner.encode(hand, vectors[0])
 
     def contact_ids(self, hand: str, contacts) -> list[int]:
         """The contact block: <finger:f> <point:c> per finger of the hand (c = NO_CONTACT -> <point:none>)."""
@@ -154,21 +173,37 @@ class Formatter:
             ids += self.contact_ids(hand, contacts)
         return ids
 
-    def grasp_ids(self, hand: str, vector, contacts=None) -> tuple[list[int], list[int]]:
-        """(ids of an answer's grasp: prefix + bins, the bins); bins as bin tokens or as decimal text."""
+    def grasp_ids(self, hand: str, vector, contacts=None, ref=None) -> tuple[list[int], list[int]]:
+        """(ids of an answer's grasp: prefix + bins, the bins); bins as bin tokens or as decimal text; with
+        `ref` (a retrieved-context model) the bins are the correction of `ref` (context.residual)."""
         bins = self.binner.encode(hand, vector)
+        if ref is not None:
+            from .context import residual
+
+            bins = residual(bins, ref, self.binner.n_bins)
         body = [self.vocab.bin(b) for b in bins] if self.bin_tokens else self.text(" ".join(map(str, bins)))
         return self.grasp_prefix(hand, contacts) + body, bins
 
-    def conversation(self, conv, vectors: dict, max_len: int, contacts: dict | None = None) -> Sequence:
+    def conversation(self, conv, vectors: dict, max_len: int, contacts: dict | None = None,
+                     contexts: dict | None = None) -> Sequence:
         """`conv`: a dataset Conversation; `vectors`: grasp_id -> (hand, vector); `contacts` (a model with
-        contact tokens): grasp_id -> its contact entries (`contact_targets`)."""
+        contact tokens): grasp_id -> its contact entries (`contact_targets`); `contexts` (a model with
+        context_k > 0): request key -> its retrieved vectors (`context.build_contexts`)."""
+        from .context import request_key
+
         ids, labels, grasps = [], [], []
         queue = list(conv.grasp_ids)
         turns = conv.conversations
         for t in range(0, len(turns) - 1, 2):
             q, a = turns[t]["value"], turns[t + 1]["value"]
-            u = self.user_turn(q, first=(t == 0))
+            ctx = {}
+            if self.context_k:
+                for hand in dict.fromkeys(m.group(1) for m in GRASP_RE.finditer(a)):
+                    key = request_key(conv.object_id, q, hand)
+                    if contexts is None or key not in contexts:
+                        raise ValueError(f"conversation {conv.id}: no retrieved context for its {hand} request")
+                    ctx[hand] = contexts[key]
+            u = self.user_turn(q, first=(t == 0), context=list(ctx.items()))
             ans, pos = [], 0
             turn_grasps = []
             for m in GRASP_RE.finditer(a):
@@ -180,7 +215,7 @@ class Formatter:
                 if self.contact_tokens and (contacts is None or gid not in contacts):
                     raise ValueError(f"conversation {conv.id}: no contact entries for grasp {gid}")
                 c = contacts[gid] if self.contact_tokens else None
-                g, bins = self.grasp_ids(hand, vec, c)
+                g, bins = self.grasp_ids(hand, vec, c, self.context_ref(hand, ctx[hand]) if ctx else None)
                 # the one-pass decoder reads the hidden state at the last token before the bins (the hand
                 # token, or the last contact entry; without either, the token before the grasp)
                 turn_grasps.append((len(u) + len(ans) + len(self.grasp_prefix(hand, c)) - 1, hand, bins))
@@ -244,9 +279,14 @@ class Formatter:
             text += f"<hand:{p[1]}> {block}<grasp>" + " ".join(f"{x:.5f}" for x in p[2]) + "</grasp>"
         return (text + (self.tok.decode(buf) if buf else "")).strip()
 
-    def grasp_prompt(self, question: str, hand: str) -> list[int]:
-        """Inference prompt: the question, then the answer forced to start with the hand token."""
-        return self.user_turn(question, first=True) + ([self.vocab.hand(hand)] if self.hand_token else [])
+    def grasp_prompt(self, question: str, hand: str, context: list | None = None) -> list[int]:
+        """Inference prompt: the question (+ the retrieved `context` vectors of the hand), then the answer
+        forced to start with the hand token."""
+        if bool(self.context_k) != bool(context):
+            raise ValueError(f"this model reads {self.context_k} retrieved grasps per request, given "
+                             f"{len(context or [])}" if self.context_k else "this model was trained without a retrieved context")
+        u = self.user_turn(question, first=True, context=[(hand, context)] if context else None)
+        return u + ([self.vocab.hand(hand)] if self.hand_token else [])
 
 
 def collate(seqs: list[Sequence], point_cache: dict) -> dict:

@@ -73,7 +73,7 @@ class GraspLLM(nn.Module):
         self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins if cfg.bin_tokens else 0,
                            encoder.cfg.n_groups if cfg.contact_tokens else 0)
         self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token,
-                             cfg.bin_tokens)
+                             cfg.bin_tokens, cfg.context_k)
         if not cfg.bin_tokens:
             self.digit_ids, self.sep_id = self._number_token_ids()
         H = self.llm.config.hidden_size
@@ -263,17 +263,27 @@ class GraspLLM(nn.Module):
     @torch.no_grad()
     def decode_grasp(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
                      decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,
-                     contacts: list[int | None] | None = None) -> tuple[list[int], np.ndarray]:
+                     contacts: list[int | None] | None = None, context: list | None = None) -> tuple[list[int], np.ndarray]:
         """(contact entries: one per finger of the hand, NO_CONTACT or a point-token index, [] without
         contact tokens; bins (D,): always D integers in [0, n_bins)). `contacts`: forced entries per finger
-        (`steer`), None = the model's choice."""
-        from transformers import DynamicCache
-
+        (`steer`), None = the model's choice. `context` (a model with context_k > 0): the k retrieved grasp
+        vectors of the hand (agents.graspllm.context); the decoded correction is applied to the first."""
         hand = get_hand(hand).name
-        D = self.binner.dim(hand)
         if decode not in ("ar", "parallel"):
             raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
-        ids = torch.tensor([self.fmt.grasp_prompt(question, hand)])
+        ids = torch.tensor([self.fmt.grasp_prompt(question, hand, context)])
+        entries, bins = self._decode(ids, tokens, scale, hand, decode, temperature, generator, contacts)
+        if self.cfg.context_k:
+            from .context import absolute
+
+            bins = absolute(bins, self.fmt.context_ref(hand, context), self.cfg.n_bins)
+        return entries, bins
+
+    def _decode(self, ids, tokens, scale, hand: str, decode: str, temperature: float, generator,
+                contacts) -> tuple[list[int], np.ndarray]:
+        from transformers import DynamicCache
+
+        D = self.binner.dim(hand)
         x = self.embed(ids, tokens, scale)
         entries: list[int] = []
         if decode == "parallel" and not self.vocab.n_points:
@@ -289,9 +299,9 @@ class GraspLLM(nn.Module):
 
     def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
                     decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,
-                    contacts: list[int | None] | None = None) -> np.ndarray:
+                    contacts: list[int | None] | None = None, context: list | None = None) -> np.ndarray:
         """Bins (D,) of one grasp for `hand` (`decode_grasp` without its contact entries)."""
-        return self.decode_grasp(tokens, scale, question, hand, decode, temperature, generator, contacts)[1]
+        return self.decode_grasp(tokens, scale, question, hand, decode, temperature, generator, contacts, context)[1]
 
     def _ar_contacts(self, pending: list[int], cache, tokens: torch.Tensor, hand: str, forced,
                      temperature: float = 0.0, generator=None) -> tuple[list[int], torch.Tensor, object]:
@@ -364,7 +374,8 @@ class GraspLLM(nn.Module):
     def grasp_with_contacts(self, points, scale, question: str, hand: str, decode: str = "ar",
                             contacts: dict | None = None, **kw) -> tuple[np.ndarray, dict[str, int | None]]:
         """(grasp vector, {finger: point-token index or None (touches nothing)}; {} without contact tokens).
-        `contacts`: the user's steering, as `steer` takes it; the other fingers are the model's."""
+        `contacts`: the user's steering, as `steer` takes it; the other fingers are the model's. A
+        retrieved-context model also takes `context=[vector, ...]` (`decode_grasp`)."""
         hand = get_hand(hand).name
         tokens, s = self.point_tokens(points, scale)
         cloud = self.object_cloud(points, scale) if contacts and self.vocab.n_points else None
@@ -392,6 +403,10 @@ class GraspLLM(nn.Module):
 
         if len(turns) % 2 != 1:
             raise ValueError("turns must alternate human, assistant, ..., and end with a human turn")
+        if self.cfg.context_k:
+            raise ValueError("chat: a retrieved-context model (context_k > 0) reads the retrieved grasps of the hand it "
+                             "is asked for, which free text does not name; ask it one grasp at a time "
+                             "(GraspLLMAgent.act, or grasp_vector with context=...)")
         tokens, s = self.point_tokens(points, scale)
         cloud = self.object_cloud(points, scale) if self.vocab.n_points else None
         geometric = (lambda hand, v: contact_targets(hand, v, cloud)) if cloud is not None else None

@@ -43,7 +43,7 @@ def pick(convs: list, n: int, rng: np.random.Generator) -> list:
     return [convs[i] for i in sorted(rng.choice(len(convs), n, replace=False))]
 
 
-def build_sets(model: GraspLLM, ds, hands: list[str] | None) -> dict:
+def build_sets(model: GraspLLM, ds, hands: list[str] | None, data: str = "", out: Path | None = None) -> dict:
     cfg = model.cfg
     rng = np.random.default_rng(cfg.seed)
     split = conversation_split(ds)
@@ -56,7 +56,15 @@ def build_sets(model: GraspLLM, ds, hands: list[str] | None) -> dict:
     contacts = None
     if model.vocab.n_points:  # contact tokens: the targets of the grasps these conversations carry
         contacts = dataset_contacts(model.encoder, ds, {g for cs in chosen.values() for c in cs for g in c.grasp_ids})
-    return {k: [model.fmt.conversation(c, vectors, cfg.max_len, contacts) for c in cs] for k, cs in chosen.items()}
+    contexts = None
+    if cfg.context_k:  # retrieved context: the neighbours of every request, from other train objects only
+        from .context import Context, build_contexts
+
+        context = Context(cfg.context_data or data, cfg.context_k)
+        convs = [c for cs in chosen.values() for c in cs]
+        contexts = build_contexts(context, convs, (out or Path(".")) / "context_cache.json")
+    return {k: [model.fmt.conversation(c, vectors, cfg.max_len, contacts, contexts) for c in cs]
+            for k, cs in chosen.items()}
 
 
 def contact_stats(seqs: list, vocab) -> dict:
@@ -190,7 +198,9 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
         state = saved["state"]
         print(f"resuming from {out / 'state.pt'}: " + ", ".join(f"{k} step {v['step']}" for k, v in state.items()
                                                                    if isinstance(v, dict)))
-    sets = build_sets(model, ds, hands)
+    if cfg.context_k and not cfg.context_data:
+        cfg.context_data = str(data)  # the checkpoint names its index; the agent reads it from there
+    sets = build_sets(model, ds, hands, str(data), out)
     state["val_seqs"] = sets["val"]
     cache_path = out / "encoder_cache.pt"
     if cache_path.exists():

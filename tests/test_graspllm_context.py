@@ -1,0 +1,123 @@
+"""Multi-GraspLLM with a retrieved context (agents/graspllm/context.py, issue 25 item 3), on the `tiny` config.
+
+The fixture dataset has two train objects (cube_6cm, mug_000); Allegro and Panda have grasps on both, so a
+request on one object gets its context from the other (the query's own object is never in its context).
+"""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from agents.base import make_agent
+from agents.graspllm.config import get_config
+from agents.graspllm.context import Context, absolute, conversation_requests, request_key, residual
+from agents.graspllm.model import GraspLLM
+from agents.graspllm.train import train
+from mg_env.datasets import load_dataset
+from mg_env.hands import get_hand
+from mg_env.objects import load_asset
+
+FIXTURE = "tests/fixtures/synth_dataset"
+HANDS = ["allegro", "panda"]  # the fixture's hands with grasps on both of its objects
+
+
+def obs_of(object_id: str, hand: str, instruction: str = "") -> dict:
+    pc = load_asset(object_id).point_cloud()
+    return {"points": pc.points, "normals": pc.normals, "scale": np.array([pc.scale], np.float32),
+            "hand": hand, "object": object_id, "instruction": instruction}
+
+
+@pytest.fixture(scope="module")
+def trained_context(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("tiny_context")
+    summary = train("tiny", FIXTURE, str(out), HANDS, overrides={"stage1_epochs": 3, "stage2_epochs": 6, "context_k": 2})
+    return out, summary
+
+
+def test_a_correction_round_trips_and_no_change_is_the_middle_token():
+    rng = np.random.default_rng(0)
+    n = 384
+    b, ref = rng.integers(0, n, 200), rng.integers(0, n, 200)
+    r = residual(b, ref, n)
+    assert r.min() >= 0 and r.max() < n
+    near = np.abs(b - ref) < n // 2  # corrections within half the range are exact
+    assert np.array_equal(absolute(r, ref, n)[near], b[near])
+    assert np.all(residual(ref, ref, n) == n // 2)
+    out = absolute(rng.integers(0, n, 200), ref, n)  # any tokens decode to valid bins
+    assert out.min() >= 0 and out.max() < n
+
+
+def test_the_context_never_comes_from_the_query_object():
+    ctx = Context(FIXTURE, 2)
+    for oid in ("cube_6cm", "mug_000"):
+        for hand in HANDS:
+            o = obs_of(oid, hand, "Grasp it.")
+            rows = ctx.retrieval.neighbours(o, 5)
+            assert rows and all(ctx.retrieval.index["object"][i] != oid for i in rows)
+            vs = ctx.vectors(o)
+            assert len(vs) == 2 and all(v.shape == (get_hand(hand).grasp_dim,) for v in vs)
+    with pytest.raises(ValueError, match="context_data"):
+        Context("", 2)
+
+
+def test_a_context_model_trains_and_corrects_the_first_retrieved_grasp(trained_context):
+    out, summary = trained_context
+    log = json.loads((out / "train_log.json").read_text())
+    loss = lambda rs: np.mean([r["loss"] for r in rs])
+    s1, s2 = [r for r in log if r["stage"] == "stage1"], [r for r in log if r["stage"] == "stage2"]
+    assert loss(s2[-5:]) < 0.7 * loss(s1[:3])
+    agent = make_agent("graspllm", checkpoint=out)
+    m = agent.model
+    assert m.cfg.context_k == 2 and m.cfg.context_data == FIXTURE  # the checkpoint names its index
+    o = obs_of("mug_000", "allegro", "Grasp the mug.")
+    ctx = agent.context.vectors(o)
+    # the prompt carries both retrieved grasps as hand + bin tokens
+    prompt = m.fmt.grasp_prompt("Grasp the mug.", "allegro", ctx)
+    D = get_hand("allegro").grasp_dim
+    assert sum(m.vocab.is_bin(t) for t in prompt) == 2 * D
+    assert prompt.count(m.vocab.hand("allegro")) == 3  # two in the context, one opening the answer
+    tokens, s = m.point_tokens(o["points"], o["scale"])
+    for decode in ("ar", "parallel"):
+        for t in (0.0, 1.0, 5.0):
+            bins = m.decode_bins(tokens, s, "Grasp the mug.", "allegro", decode, t, torch.Generator().manual_seed(1),
+                                 context=ctx)
+            assert bins.shape == (D,) and bins.min() >= 0 and bins.max() < m.cfg.n_bins
+    # with a "no change" correction in every dimension the model proposes the first retrieved grasp
+    ref = m.fmt.context_ref("allegro", ctx)
+    assert np.array_equal(absolute(np.full(D, m.cfg.n_bins // 2), ref, m.cfg.n_bins), ref)
+    # candidates each correct a different transfer
+    props = agent.propose(o, 3)
+    assert len(props) == 3 and all(p.hand == "allegro" for p in props)
+    with pytest.raises(ValueError, match="retrieved grasps per request"):
+        m.fmt.grasp_prompt("Grasp the mug.", "allegro")
+    with pytest.raises(ValueError, match="retrieved-context model"):
+        m.chat(o["points"], o["scale"], ["Grasp the mug."])
+
+
+def test_training_contexts_come_from_other_objects_and_are_cached(trained_context):
+    out, _ = trained_context
+    cache = json.loads((out / "context_cache.json").read_text())
+    ds = load_dataset(FIXTURE)
+    # no cached context is a grasp of the request's own object (a transfer onto its own object is the
+    # grasp itself, backed off at most)
+    checked = 0
+    for conv in ds.conversations:
+        for oid, q, hand in conversation_requests(conv):
+            if hand not in HANDS or request_key(oid, q, hand) not in cache:
+                continue
+            vs = [np.asarray(v) for v in cache[request_key(oid, q, hand)]]
+            assert all(not any(np.allclose(v, g.vector) for g in ds.grasps if g.object_id == oid and g.hand == hand) for v in vs)
+            checked += 1
+    assert checked > 0
+
+
+def test_a_paper_model_refuses_a_context(tmp_path):
+    ds = load_dataset(FIXTURE)
+    m = GraspLLM(get_config("tiny"), ds.bounds)
+    v = np.asarray(ds.grasps[0].vector)
+    with pytest.raises(ValueError, match="without a retrieved context"):
+        m.fmt.grasp_prompt("Grasp it.", ds.grasps[0].hand, [v, v])
+    with pytest.raises(ValueError, match="bin_tokens=true"):
+        GraspLLM(get_config("tiny", context_k=2, bin_tokens=False), ds.bounds)
