@@ -36,16 +36,18 @@ def trained_context(tmp_path_factory):
     return out, summary
 
 
-def test_a_correction_round_trips_and_no_change_is_the_middle_token():
+def test_a_correction_round_trips_within_its_window_and_keeps_the_reference_beyond():
     rng = np.random.default_rng(0)
-    n = 384
-    b, ref = rng.integers(0, n, 200), rng.integers(0, n, 200)
-    r = residual(b, ref, n)
-    assert r.min() >= 0 and r.max() < n
-    near = np.abs(b - ref) < n // 2  # corrections within half the range are exact
+    n, w = 384, 16
+    b, ref = rng.integers(0, n, 400), rng.integers(0, n, 400)
+    r = residual(b, ref, n, w)
+    assert r.min() >= n // 2 - w and r.max() <= n // 2 + w
+    near = np.abs(b - ref) <= w  # corrections within the window are exact
+    assert near.any() and (~near).any()
     assert np.array_equal(absolute(r, ref, n)[near], b[near])
-    assert np.all(residual(ref, ref, n) == n // 2)
-    out = absolute(rng.integers(0, n, 200), ref, n)  # any tokens decode to valid bins
+    assert np.array_equal(absolute(r, ref, n)[~near], ref[~near])  # beyond it: keep the transfer's bin
+    assert np.all(residual(ref, ref, n, w) == n // 2)
+    out = absolute(rng.integers(0, n, 400), ref, n)  # any tokens decode to valid bins
     assert out.min() >= 0 and out.max() < n
 
 
@@ -84,12 +86,19 @@ def test_a_context_model_trains_and_corrects_the_first_retrieved_grasp(trained_c
             bins = m.decode_bins(tokens, s, "Grasp the mug.", "allegro", decode, t, torch.Generator().manual_seed(1),
                                  context=ctx)
             assert bins.shape == (D,) and bins.min() >= 0 and bins.max() < m.cfg.n_bins
+            ref = m.fmt.context_ref("allegro", ctx)  # only corrections within the window are written
+            assert np.abs(bins - ref).max() <= m.cfg.context_window
     # with a "no change" correction in every dimension the model proposes the first retrieved grasp
     ref = m.fmt.context_ref("allegro", ctx)
     assert np.array_equal(absolute(np.full(D, m.cfg.n_bins // 2), ref, m.cfg.n_bins), ref)
-    # candidates each correct a different transfer
+    # candidates each correct a different transfer; decoded as one batch, they are the one-by-one decodings
     props = agent.propose(o, 3)
     assert len(props) == 3 and all(p.hand == "allegro" for p in props)
+    windows = [w[:2] for w in (agent.context.vectors(o, 4)[i:] for i in range(3))]
+    for decode in ("ar", "parallel"):
+        batch = m.decode_candidates(tokens, s, "Grasp the mug.", "allegro", windows, decode)
+        single = [m.decode_bins(tokens, s, "Grasp the mug.", "allegro", decode, context=w) for w in windows]
+        assert all(np.array_equal(a, b) for a, b in zip(batch, single))
     with pytest.raises(ValueError, match="retrieved grasps per request"):
         m.fmt.grasp_prompt("Grasp the mug.", "allegro")
     with pytest.raises(ValueError, match="retrieved-context model"):

@@ -83,12 +83,19 @@ class GraspLLMAgent(Agent):
         if self.context is not None:
             near = self.context.vectors({**obs, "hand": hand}, max(int(n), 1) + k - 1)
             windows = [near[i:i + k] for i in range(len(near) - k + 1)][:max(int(n), 1)]
-        out = []
-        for ctx in windows:
-            v, self.last_contacts = self.model.grasp_with_contacts(
-                obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode, contacts=contacts,
-                temperature=self.temperature, generator=self.gen, context=ctx)
-            out.append(Grasp.from_vector(hand, np.asarray(v)))
+        if len(windows) > 1 and not contacts:  # candidates decoded as one batch
+            tokens, s = self.model.point_tokens(obs["points"], obs.get("scale"))
+            bins = self.model.decode_candidates(tokens, s, self.question(obs, hand), hand, windows, self.decode,
+                                                self.temperature, self.gen)
+            out = [Grasp.from_vector(hand, self.model.binner.decode(hand, b)) for b in bins]
+            self.last_contacts = {}  # (a contact model's entries are per grasp: it decodes one by one)
+        else:
+            out = []
+            for ctx in windows:
+                v, self.last_contacts = self.model.grasp_with_contacts(
+                    obs["points"], obs.get("scale"), self.question(obs, hand), hand, self.decode, contacts=contacts,
+                    temperature=self.temperature, generator=self.gen, context=ctx)
+                out.append(Grasp.from_vector(hand, np.asarray(v)))
         self._cpu += time.process_time() - c0
         self._n += 1
         return out

@@ -34,6 +34,9 @@ class GraspLLMConfig:
     # (retrieval's neighbours carried to the observed object, never from its own object: agents.graspllm.context), and
     # the answer's bins are a correction of the first of them; 0 (default, every earlier checkpoint) is the paper's prompt.
     # 2: the nearest transfer to correct plus a second opinion, for ~2 x D more prompt tokens (D = 7 to 30)
+    context_window: int = 16  # a correction moves a dimension by at most 16 bins (4 % of its train range: 1.2-1.7 cm of
+    # wrist position, ~0.26 rad of rotation vector, <= 0.08 rad of a joint); farther, the target is "keep" (context.residual): ~17 % of the
+    # dimensions of v3's train requests lie within 16 bins of the nearest transfer, so "keep" is the majority
     context_data: str = ""  # the dataset whose TRAIN split is the context's index ("" = the training data)
     pointer_dim: int = 64  # contact pointer's query / key width (like parallel_dim): 64 FPS tokens to tell apart
     adaptor_hidden: int = 0  # 0 = the LLM width (LLaVA-1.5's 2-layer MLP projector)

@@ -3,10 +3,15 @@
 A model trained with `context_k = k > 0` reads, after the question, the k nearest train grasps of the
 requested hand (the `retrieval` agent's neighbours by object shape and instruction, each carried to the
 observed object and backed off its cloud: `RetrievalAgent.transfer`), written as grasp-bin tokens. Its
-answer's bins are then a *correction* of the first of them, not an absolute grasp: residual bin
-r = b - b_ref + n_bins // 2 (clipped to the bins), so a model that has learned nothing but the most
-frequent correction (no change) proposes the transfer itself, and the model's job is to correct a
-transfer instead of inventing a grasp from nothing.
+answer's bins are then a *correction* of the first of them, not an absolute grasp: correction token
+r = b - b_ref + n_bins // 2 where |b - b_ref| <= `context_window`, else n_bins // 2 (keep), and the decoder
+only writes tokens within the window. So the model corrects a transfer instead of inventing a grasp, and one
+that has learned nothing proposes the transfer itself.
+
+Why the window: on v3's train requests the ground truth lies a median 50-90 bins (of 384) from the nearest
+transfer in every dimension, i.e. it is another grasp, not a correction of this one. Unbounded corrections
+(clipped to the bins) trained a model that wrote only the extreme tokens 0 and 383 (the clipped mass, 5-9 %
+of the dimensions, was the mode of a near-uniform target): its grasps were 150-180 bins off.
 
 The index is the TRAIN split of `context_data` and never holds the query's object (`leave_out_query`):
 a train conversation's context comes from other objects, as a test object's does.
@@ -22,9 +27,12 @@ import numpy as np
 from mg_env.cache import atomic_write_json
 
 
-def residual(bins, ref, n_bins: int) -> np.ndarray:
-    """Absolute bins -> the correction tokens relative to `ref` (n_bins // 2 = no change)."""
-    return np.clip(np.asarray(bins, np.int64) - np.asarray(ref, np.int64) + n_bins // 2, 0, n_bins - 1)
+def residual(bins, ref, n_bins: int, window: int) -> np.ndarray:
+    """Absolute bins -> the correction tokens relative to `ref` (n_bins // 2 = no change): a dimension within
+    `window` bins of the reference is corrected exactly, one farther away keeps the reference's bin (there the
+    ground truth is another grasp, not a correction of this one: module docstring)."""
+    d = np.asarray(bins, np.int64) - np.asarray(ref, np.int64)
+    return np.where(np.abs(d) <= window, d, 0) + n_bins // 2
 
 
 def absolute(res, ref, n_bins: int) -> np.ndarray:
@@ -41,14 +49,25 @@ class Context:
     obs' hand carried to its object (grasp vectors, nearest first), never from the obs' own object."""
 
     def __init__(self, dataset: str, k: int):
-        from ..retrieval import RetrievalAgent
+        from mg_env.datasets import resolve_dataset
 
         if int(k) < 1:
             raise ValueError(f"context_k must be >= 1 for a retrieved context, got {k}")
         if not dataset:
             raise ValueError("a retrieved context needs context_data: the dataset whose train split is the index")
+        resolve_dataset(dataset)  # a missing dataset is an error now, not at the first grasp
         self.dataset, self.k = str(dataset), int(k)
-        self.retrieval = RetrievalAgent(dataset=self.dataset, split="train", leave_out_query=True)
+        self._retrieval = None
+
+    @property
+    def retrieval(self):
+        """The retrieval agent over the index, built at first use (the index takes minutes the first time on a
+        machine, then it is read from the on-disk cache: agents.retrieval)."""
+        if self._retrieval is None:
+            from ..retrieval import RetrievalAgent
+
+            self._retrieval = RetrievalAgent(dataset=self.dataset, split="train", leave_out_query=True)
+        return self._retrieval
 
     def vectors(self, obs: dict, n: int | None = None) -> list[np.ndarray]:
         rows = self.retrieval.neighbours(obs, n or self.k)

@@ -124,11 +124,12 @@ class Formatter:
     """Builds training sequences and inference prompts with one tokenizer, vocab, binner and flags."""
 
     def __init__(self, tok, vocab: Vocab, binner: GraspBinner, n_point_tokens: int,
-                 hand_token: bool = True, scale_token: bool = True, bin_tokens: bool = True, context_k: int = 0):
+                 hand_token: bool = True, scale_token: bool = True, bin_tokens: bool = True, context_k: int = 0,
+                 context_window: int = 16):
         self.tok, self.vocab, self.binner, self.G = tok, vocab, binner, n_point_tokens
         self.hand_token, self.scale_token, self.bin_tokens = hand_token, scale_token, bin_tokens
         self.contact_tokens = vocab.n_points > 0
-        self.context_k = int(context_k)
+        self.context_k, self.context_window = int(context_k), int(context_window)
         if self.context_k and not (bin_tokens and hand_token):
             raise ValueError("context_k > 0 writes the retrieved grasps as hand + bin tokens: it needs "
                              "bin_tokens=true and hand_token=true")
@@ -180,7 +181,7 @@ class Formatter:
         if ref is not None:
             from .context import residual
 
-            bins = residual(bins, ref, self.binner.n_bins)
+            bins = residual(bins, ref, self.binner.n_bins, self.context_window)
         body = [self.vocab.bin(b) for b in bins] if self.bin_tokens else self.text(" ".join(map(str, bins)))
         return self.grasp_prefix(hand, contacts) + body, bins
 

@@ -73,7 +73,7 @@ class GraspLLM(nn.Module):
         self.vocab = Vocab(base_vocab, self.binner.hands, cfg.n_bins if cfg.bin_tokens else 0,
                            encoder.cfg.n_groups if cfg.contact_tokens else 0)
         self.fmt = Formatter(self.tok, self.vocab, self.binner, encoder.cfg.n_groups, cfg.hand_token, cfg.scale_token,
-                             cfg.bin_tokens, cfg.context_k)
+                             cfg.bin_tokens, cfg.context_k, cfg.context_window)
         if not cfg.bin_tokens:
             self.digit_ids, self.sep_id = self._number_token_ids()
         H = self.llm.config.hidden_size
@@ -153,6 +153,15 @@ class GraspLLM(nn.Module):
     def bin_logits(self, h: torch.Tensor) -> torch.Tensor:
         b0 = self.vocab.bin0 - self.vocab.base_vocab
         return h @ self.new_emb.weight[b0:b0 + self.vocab.n_bins].T
+
+    def allowed_bins(self, logits: torch.Tensor) -> torch.Tensor:
+        """A context model's decoder writes only corrections within its window (context.residual); others any bin."""
+        if not self.cfg.context_k:
+            return logits
+        mid, w = self.cfg.n_bins // 2, self.cfg.context_window
+        keep = torch.zeros(logits.shape[-1], dtype=torch.bool)
+        keep[max(mid - w, 0):mid + w + 1] = True
+        return logits.masked_fill(~keep, -float("inf"))
 
     def contact_logits(self, h: torch.Tensor, point_tokens: torch.Tensor) -> torch.Tensor:
         """h (N, H), the frozen encoder tokens of each row's object (N, G, C) -> (N, G + 1): class 0 =
@@ -293,9 +302,37 @@ class GraspLLM(nn.Module):
             if self.vocab.n_points:
                 entries, h, cache = self._ar_contacts([], cache, tokens, hand, contacts, temperature, generator)
         if decode == "parallel":
-            lg = self.parallel_logits(h[:, -1], hand)[0]
+            lg = self.allowed_bins(self.parallel_logits(h[:, -1], hand)[0])
             return entries, self._pick(lg, temperature, generator).numpy()
         return entries, np.array(self._ar_bins(h, cache, D, temperature, generator)[0], dtype=np.int64)
+
+    @torch.no_grad()
+    def decode_candidates(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
+                          contexts: list[list], decode: str = "ar", temperature: float = 0.0,
+                          generator: torch.Generator | None = None) -> list[np.ndarray]:
+        """Bins (D,) of one grasp per retrieved context (a context model's candidates, `agent.propose`), decoded
+        as one batch: the prompts differ only in their context's bins, so they have one length. A model with
+        contact tokens decodes them one by one (its entries are per grasp)."""
+        from transformers import DynamicCache
+
+        from .context import absolute
+
+        hand = get_hand(hand).name
+        if not self.cfg.context_k or self.vocab.n_points or len(contexts) == 1:
+            return [self.decode_bins(tokens, scale, question, hand, decode, temperature, generator, context=c)
+                    for c in contexts]
+        if decode not in ("ar", "parallel"):
+            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
+        ids = torch.tensor([self.fmt.grasp_prompt(question, hand, c) for c in contexts])
+        B = len(contexts)
+        x = self.embed(ids, tokens.expand(B, -1, -1), scale.reshape(1).expand(B))
+        if decode == "parallel":
+            h, _ = self.hidden(x)
+            bins = self._pick(self.allowed_bins(self.parallel_logits(h[:, -1], hand)), temperature, generator)
+        else:
+            h, cache = self.hidden(x, cache=DynamicCache())
+            bins = self._ar_bin_tokens(h, cache, self.binner.dim(hand), temperature, generator)[0]
+        return [absolute(b, self.fmt.context_ref(hand, c), self.cfg.n_bins) for b, c in zip(bins.numpy(), contexts)]
 
     def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
                     decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,
@@ -327,12 +364,17 @@ class GraspLLM(nn.Module):
         """D bins decoded after the hidden states h (1, T, H): (bins, last hidden states, cache)."""
         if not self.cfg.bin_tokens:
             return self._ar_text_bins(h, cache, D, temperature, generator)
+        bins, h, cache = self._ar_bin_tokens(h, cache, D, temperature, generator)
+        return [int(b) for b in bins[0]], h, cache
+
+    def _ar_bin_tokens(self, h, cache, D: int, temperature: float = 0.0, generator=None):
+        """D bin tokens decoded after the hidden states h (B, T, H) of B prompts: ((B, D) bins, h, cache)."""
         out = []
         for _ in range(D):
-            b = self._pick(self.bin_logits(h[:, -1]), temperature, generator)  # (1,)
-            out.append(int(b[0]))
+            b = self._pick(self.allowed_bins(self.bin_logits(h[:, -1])), temperature, generator)  # (B,)
+            out.append(b)
             h, cache = self.hidden(self.new_emb(b + (self.vocab.bin0 - self.vocab.base_vocab))[:, None], cache=cache)
-        return out, h, cache
+        return torch.stack(out, 1), h, cache
 
     def _ar_text_bins(self, h, cache, D: int, temperature: float, generator) -> tuple[list[int], torch.Tensor, object]:
         """Bins as decimal text ("12 305 7"), constrained to exactly D numbers in [0, n_bins): digits that
@@ -366,7 +408,8 @@ class GraspLLM(nn.Module):
     def _pick(logits: torch.Tensor, temperature: float, generator) -> torch.Tensor:
         if temperature <= 0:
             return logits.argmax(-1)
-        return torch.multinomial(F.softmax(logits / temperature, -1), 1, generator=generator)[..., 0]
+        p = F.softmax(logits / temperature, -1)
+        return torch.multinomial(p.reshape(-1, p.shape[-1]), 1, generator=generator).reshape(p.shape[:-1])
 
     def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
         return self.grasp_with_contacts(points, scale, question, hand, decode, **kw)[0]
