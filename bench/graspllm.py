@@ -3,9 +3,10 @@
     python bench/graspllm.py [--checkpoint agents/checkpoints/graspllm_cpu_mix_v1] [--n 5] [--threads 1]
 
 Times are process CPU time (time.process_time: wall time on the shared machine measures the neighbours),
-medians over objects x hands, for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
+medians over objects x hands, of the agent alone and of `fitted` around it (8 candidates where the model gives
+several, ranked by the fit cost, the best fitted), for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
 64 point tokens. Without a checkpoint the same architecture is built untrained (speed does not depend on
-the weights; bounds from docs/datasets/multigraspset_v0). Target: <= 1 s per grasp. Writes
+the weights; bounds from docs/datasets/multigraspset_v0). Target: <= 1.5 s per grasp, fit included. Writes
 bench/results/graspllm.json.
 """
 from __future__ import annotations
@@ -36,18 +37,39 @@ OBJECTS = ["mug_003", "hammer_002", "bottle_004", "cube_6cm", "kettle_004", "kni
 HANDS = ["allegro", "shadow", "panda"]
 
 
+def observations(n: int) -> list[dict]:
+    out = []
+    for oid in OBJECTS[:n]:
+        pc = load_asset(oid).point_cloud()
+        for hand in HANDS:
+            out.append({"points": pc.points, "normals": pc.normals, "scale": np.array([pc.scale], np.float32),
+                        "hand": hand, "object": oid, "instruction": f"How do you grasp the {oid.split('_')[0]} using the {hand}?"})
+    return out
+
+
+def time_agent(agent, obs: list[dict]) -> dict:
+    per = []
+    agent.act(obs[0])  # the first call builds what is built once (a context model's index)
+    for o in obs:
+        c0 = time.process_time()
+        agent.act(o)
+        per.append(time.process_time() - c0)
+    return {"median_s": float(np.median(per)), "max_s": float(np.max(per)), "n": len(per)}
+
+
 def time_decoders(model: GraspLLM, n: int) -> dict:
+    """CPU seconds per grasp of `make_agent("graspllm")` with each decoder (a context model's retrieval
+    included), and of `fitted` around it (its candidates ranked by the fit cost, the best fitted: the
+    whole cost of a grasp)."""
+    from agents.base import make_agent
+    from agents.graspllm.agent import GraspLLMAgent
+
+    obs = observations(n)
     out = {}
-    clouds = [load_asset(o).point_cloud() for o in OBJECTS[:n]]
     for decode in ("ar", "parallel"):
-        per = []
-        for pc, oid in zip(clouds, OBJECTS):
-            for hand in HANDS:
-                q = f"How do you grasp the {oid.split('_')[0]} using the {hand}?"
-                c0 = time.process_time()
-                model.grasp_vector(pc.points, pc.scale, q, hand, decode)
-                per.append(time.process_time() - c0)
-        out[decode] = {"median_s": float(np.median(per)), "max_s": float(np.max(per)), "n": len(per)}
+        out[decode] = time_agent(GraspLLMAgent(model=model, decode=decode), obs)
+        out[f"{decode}+fit"] = time_agent(make_agent("fitted", base=GraspLLMAgent(model=model, decode=decode)), obs)
+    clouds = [load_asset(o).point_cloud() for o in OBJECTS[:n]]
     c0 = time.process_time()
     for pc in clouds:
         model.point_tokens(pc.points, pc.scale)
@@ -59,9 +81,14 @@ def time_training(model: GraspLLM, steps: int = 4) -> dict:
     """Stage-2 forward + backward tokens/s on the fixture's conversations (LoRA on)."""
     from agents.graspllm.train import build_sets
 
+    import tempfile
+
     ds = load_dataset(ROOT / "tests/fixtures/synth_dataset")
     model.enable_lora()
-    seqs = build_sets(model, ds, None)["stage2"]
+    # a context model reads its neighbours from other objects: the fixture's Shadow has grasps on one only
+    hands = ["allegro", "panda"] if model.cfg.context_k else None
+    with tempfile.TemporaryDirectory() as tmp:
+        seqs = build_sets(model, ds, hands, out=Path(tmp))["stage2"]
     cache = encode_objects(model.encoder, {s.object_id for s in seqs})
     model.train()
     tok, cpu = 0, 0.0
@@ -100,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {"model": source, "config": model.cfg.to_dict(), "threads": args.threads, "load_cpu_s": load_s,
            "decoders": time_decoders(model, args.n), "training": time_training(model),
            "cpu": platform.processor() or platform.machine(),
-           "target": "median time per grasp <= 1 s (default recipe)"}
+           "target": "median time per grasp <= 1.5 s, fitting and ranking included (issue 25)"}
     out = Path(args.out)
     atomic_write_json(out, res)
     print(json.dumps(res["decoders"], indent=1), json.dumps(res["training"], indent=1), f"-> {out}")

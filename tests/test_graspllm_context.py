@@ -130,3 +130,24 @@ def test_a_paper_model_refuses_a_context(tmp_path):
         m.fmt.grasp_prompt("Grasp it.", ds.grasps[0].hand, [v, v])
     with pytest.raises(ValueError, match="bin_tokens=true"):
         GraspLLM(get_config("tiny", context_k=2, bin_tokens=False), ds.bounds)
+
+
+def test_the_changed_share_counts_the_dimensions_a_model_moved():
+    from agents.graspllm.collapse import changed_share
+    from agents.graspllm.tokens import GraspBinner
+
+    ds = load_dataset(FIXTURE)
+    binner = GraspBinner(ds.bounds, 384)
+    recs = [{"id": f"s{i}", "hand": g.hand, "grasp": list(g.vector)} for i, g in enumerate(ds.grasps)]
+    same = changed_share(recs, recs, binner)
+    assert all(st["changed_dims"] == 0 and st["unchanged_grasps"] == 1 for st in same.values())
+    def move_x(r):  # the wrist's x five bins toward the middle of its range
+        b = binner.encode("allegro", r["grasp"])
+        b[0] += 5 if b[0] < 192 else -5
+        return dict(r, grasp=[float(binner.decode("allegro", b)[0]), *r["grasp"][1:]])
+
+    moved = [move_x(r) if r["hand"] == "allegro" else r for r in recs]
+    st = changed_share(moved, recs, binner)
+    D = get_hand("allegro").grasp_dim
+    assert st["allegro"]["changed_dims"] == pytest.approx(1 / D) and st["allegro"]["unchanged_grasps"] == 0
+    assert st["panda"]["changed_dims"] == 0

@@ -3,6 +3,7 @@ and the mean per-dimension entropy of their bins, so that a model that writes on
 cannot hide behind an average CD.
 
     python -m agents.graspllm.collapse outputs/v2/graspllm_contacts --checkpoint CKPT
+    python -m agents.graspllm.collapse outputs/v2/graspllm_context --checkpoint CKPT --against outputs/v2/retrieval
 
 Bins are the checkpoint's (`GraspBinner` from its config.json: bounds of its train split, its n_bins), so a
 fitted grasp is counted in the same bins as the model's. Entropy in bits over the samples of a hand: 0 = every
@@ -53,11 +54,28 @@ def collapse_stats(records: list[dict], binner: GraspBinner) -> dict[str, dict]:
     return out
 
 
+def changed_share(records: list[dict], against: list[dict], binner: GraspBinner) -> dict[str, dict]:
+    """{hand: {samples, changed_dims (share of dimensions whose bin differs from `against`'s grasp on the same
+    sample), unchanged_grasps (share of grasps identical in every bin)}}: e.g. how much a retrieved-context
+    model changes the retrieval agent's transfer (the first grasp it reads)."""
+    other = {r["id"]: r for r in against}
+    out = {}
+    for hand in sorted({r["hand"] for r in records if r["id"] in other}):
+        pairs = [(binner.encode(hand, r["grasp"]), binner.encode(hand, other[r["id"]]["grasp"]))
+                 for r in records if r["hand"] == hand and r["id"] in other]
+        diff = np.stack([a != b for a, b in pairs])
+        out[hand] = {"samples": len(pairs), "changed_dims": float(diff.mean()), "unchanged_grasps": float((~diff.any(1)).mean())}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = Parser(description=__doc__)
     ap.add_argument("runs", nargs="+", help="evaluation folders (agents.evaluate --out), each with records.jsonl")
     ap.add_argument("--checkpoint", default=None, help="the Multi-GraspLLM checkpoint whose bins count (default: the agent's default)")
+    ap.add_argument("--against", default=None, help="another evaluation folder of the same samples: also report the share "
+                    "of dimensions whose bin differs from its grasps (e.g. a context model against retrieval)")
     args = ap.parse_args(argv)
+    against = read_records(Path(args.against) / "records.jsonl") if args.against else None
     with about("--checkpoint"):
         binner = binner_of(args.checkpoint or default_checkpoint("graspllm"))
     for run_dir in args.runs:
@@ -65,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
         if not recs:
             raise FileNotFoundError(f"runs: {run_dir} has no records.jsonl records")
         stats = collapse_stats(recs, binner)
+        if against is not None:
+            for hand, st in changed_share(recs, against, binner).items():
+                stats.setdefault(hand, {}).update({f"vs_against_{k}": v for k, v in st.items() if k != "samples"})
         print(json.dumps({"run": str(run_dir), **stats}))
     return 0
 
