@@ -151,3 +151,23 @@ def test_the_changed_share_counts_the_dimensions_a_model_moved():
     D = get_hand("allegro").grasp_dim
     assert st["allegro"]["changed_dims"] == pytest.approx(1 / D) and st["allegro"]["unchanged_grasps"] == 0
     assert st["panda"]["changed_dims"] == 0
+
+
+def test_a_checkpoint_may_leave_out_the_frozen_encoder_its_config_names(trained_context, tmp_path):
+    import shutil
+
+    out, _ = trained_context
+    ck = tmp_path / "ck"
+    shutil.copytree(out, ck, ignore=shutil.ignore_patterns("state.pt", "encoder_cache.pt"))
+    shutil.move(str(ck / "encoder"), str(tmp_path / "enc"))
+    meta = json.loads((ck / "config.json").read_text())
+    with pytest.raises(FileNotFoundError, match="no encoder"):
+        GraspLLM.load(ck)
+    meta["config"]["encoder"] = str(tmp_path / "enc")
+    (ck / "config.json").write_text(json.dumps(meta))
+    a, b = GraspLLM.load(out), GraspLLM.load(ck)
+    o = obs_of("cube_6cm", "panda")
+    ctx = make_agent("graspllm", checkpoint=out).context.vectors(o)
+    va = a.grasp_vector(o["points"], o["scale"], "Grasp it.", "panda", context=ctx)
+    vb = b.grasp_vector(o["points"], o["scale"], "Grasp it.", "panda", context=ctx)
+    assert np.array_equal(va, vb)

@@ -517,7 +517,11 @@ class GraspLLM(nn.Module):
         binner = meta["binner"]
         if binner["n_bins"] != cfg.n_bins:
             raise ValueError(f"checkpoint {path}: binner has {binner['n_bins']} bins, config {cfg.n_bins}")
-        model = cls(cfg, binner["bounds"], encoder=load_encoder(path / "encoder"), llm=llm)
+        # a checkpoint whose frozen encoder is the shipped one it was trained with may leave it out (config `encoder`)
+        enc_dir = path / "encoder" if (path / "encoder").exists() else repo_path(cfg.encoder)
+        if not cfg.encoder and not (path / "encoder").exists():
+            raise FileNotFoundError(f"checkpoint {path}: no encoder/ folder and no encoder named in its config")
+        model = cls(cfg, binner["bounds"], encoder=load_encoder(enc_dir), llm=llm)
         if meta.get("has_lora"):
             model.enable_lora()
         sd = load_file(str(path / "model.safetensors"))
