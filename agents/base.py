@@ -28,7 +28,8 @@ CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 # The one current checkpoint of each learned agent, loaded when no checkpoint is given. Its data, recipe
 # and scores (and where it hurts): agents/checkpoints/README.md.
 DEFAULT_CHECKPOINTS: dict[str, str] = {
-    "graspllm": "graspllm_cpu_mix_v1",  # Multi-GraspLLM, CPU recipe on v1 (does not beat retrieval)
+    "graspllm": "graspllm_context_v3",  # Multi-GraspLLM with a retrieved context, CPU recipe on v3: its best row,
+    #                                     which is retrieval's (it keeps the transfer); the paper's: graspllm_cpu_mix_v1
     "cvae": "cvae_v0h",                 # the CVAE baseline trained on v0h
     "diffusion": "diffusion_v1",        # the diffusion baseline (SceneDiffuser-style) trained on v1
     "refined": "refiner_v3",            # the PPO refiner for a v0h-retrieval base (+11.9 points there)
