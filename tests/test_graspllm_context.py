@@ -88,9 +88,14 @@ def test_a_context_model_trains_and_corrects_the_first_retrieved_grasp(trained_c
             assert bins.shape == (D,) and bins.min() >= 0 and bins.max() < m.cfg.n_bins
             ref = m.fmt.context_ref("allegro", ctx)  # only corrections within the window are written
             assert np.abs(bins - ref).max() <= m.cfg.context_window
-    # with a "no change" correction in every dimension the model proposes the first retrieved grasp
+    # with a "no change" correction in every dimension the model proposes the first retrieved grasp, exactly
     ref = m.fmt.context_ref("allegro", ctx)
-    assert np.array_equal(absolute(np.full(D, m.cfg.n_bins // 2), ref, m.cfg.n_bins), ref)
+    kept = absolute(np.full(D, m.cfg.n_bins // 2), ref, m.cfg.n_bins)
+    assert np.array_equal(kept, ref) and np.array_equal(m.grasp_of("allegro", kept, ctx), ctx[0])
+    moved = kept.copy()
+    moved[0] = min(moved[0] + 1, m.cfg.n_bins - 1) if moved[0] < m.cfg.n_bins - 1 else moved[0] - 1
+    v = m.grasp_of("allegro", moved, ctx)  # a corrected dimension is its bin's centre, the others the transfer's
+    assert v[0] == m.binner.decode("allegro", moved)[0] and np.array_equal(v[1:], ctx[0][1:])
     # candidates each correct a different transfer; decoded as one batch, they are the one-by-one decodings
     props = agent.propose(o, 3)
     assert len(props) == 3 and all(p.hand == "allegro" for p in props)

@@ -87,7 +87,7 @@ class GraspLLMAgent(Agent):
             tokens, s = self.model.point_tokens(obs["points"], obs.get("scale"))
             bins = self.model.decode_candidates(tokens, s, self.question(obs, hand), hand, windows, self.decode,
                                                 self.temperature, self.gen)
-            out = [Grasp.from_vector(hand, self.model.binner.decode(hand, b)) for b in bins]
+            out = [Grasp.from_vector(hand, self.model.grasp_of(hand, b, w)) for b, w in zip(bins, windows)]
             self.last_contacts = {}  # (a contact model's entries are per grasp: it decodes one by one)
         else:
             out = []

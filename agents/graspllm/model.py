@@ -424,7 +424,18 @@ class GraspLLM(nn.Module):
         cloud = self.object_cloud(points, scale) if contacts and self.vocab.n_points else None
         entries, bins = self.decode_grasp(tokens, s, question, hand, decode, contacts=self.steer(hand, contacts, cloud), **kw)
         named = {f: (None if c == NO_CONTACT else c) for f, c in zip(hand_fingers(hand), entries)}
-        return self.binner.decode(hand, bins), named
+        return self.grasp_of(hand, bins, kw.get("context")), named
+
+    def grasp_of(self, hand: str, bins, context: list | None = None) -> np.ndarray:
+        """Grasp vector of decoded bins: the bin centres, except that where a context model wrote "keep" the
+        first retrieved grasp's exact value is kept (not its bin centre: on the real test split rounding the
+        transfer to bin centres, at most half a bin, flipped 8 % of the verdicts)."""
+        v = self.binner.decode(hand, bins)
+        if self.cfg.context_k and context:
+            ref = np.asarray(context[0], np.float64)
+            keep = np.asarray(bins) == self.fmt.context_ref(hand, context)
+            v[keep] = ref[keep]
+        return v
 
     def contact_regions(self, cloud: ObjectCloud, contacts: dict[str, int | None]) -> dict[str, np.ndarray]:
         """{finger: (k, 3) cloud points of the point token it touches} for the touching fingers: the
