@@ -69,10 +69,10 @@ def time_decoders(model: GraspLLM, n: int) -> dict:
     for decode in ("ar", "parallel"):
         out[decode] = time_agent(GraspLLMAgent(model=model, decode=decode), obs)
         out[f"{decode}+fit"] = time_agent(make_agent("fitted", base=GraspLLMAgent(model=model, decode=decode)), obs)
-    clouds = [load_asset(o).point_cloud() for o in OBJECTS[:n]]
+    clouds = obs[::len(HANDS)]  # one observation per object
     c0 = time.process_time()
-    for pc in clouds:
-        model.point_tokens(pc.points, pc.scale)
+    for o in clouds:
+        model.point_tokens(o["points"], o["scale"])
     out["encoder_only_s"] = (time.process_time() - c0) / len(clouds)
     return out
 

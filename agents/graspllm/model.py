@@ -277,23 +277,26 @@ class GraspLLM(nn.Module):
         contact tokens; bins (D,): always D integers in [0, n_bins)). `contacts`: forced entries per finger
         (`steer`), None = the model's choice. `context` (a model with context_k > 0): the k retrieved grasp
         vectors of the hand (agents.graspllm.context); the decoded correction is applied to the first."""
+        entries, bins = self._decode([context], tokens, scale, question, hand, decode, temperature, generator, contacts)
+        return entries, bins[0]
+
+    def _decode(self, contexts: list, tokens, scale, question: str, hand: str, decode: str, temperature: float,
+                generator, contacts=None) -> tuple[list[int], list[np.ndarray]]:
+        """One grasp per entry of `contexts` (None for a model without one), decoded as one batch: the prompts
+        differ only in their context's bins, so they have one length. Contact entries and bins written as
+        text are decoded for one prompt at a time. Returns (contact entries of the last grasp, bins per grasp)."""
+        from transformers import DynamicCache
+
         hand = get_hand(hand).name
         if decode not in ("ar", "parallel"):
             raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
-        ids = torch.tensor([self.fmt.grasp_prompt(question, hand, context)])
-        entries, bins = self._decode(ids, tokens, scale, hand, decode, temperature, generator, contacts)
-        if self.cfg.context_k:
-            from .context import absolute
-
-            bins = absolute(bins, self.fmt.context_ref(hand, context), self.cfg.n_bins)
-        return entries, bins
-
-    def _decode(self, ids, tokens, scale, hand: str, decode: str, temperature: float, generator,
-                contacts) -> tuple[list[int], np.ndarray]:
-        from transformers import DynamicCache
-
-        D = self.binner.dim(hand)
-        x = self.embed(ids, tokens, scale)
+        if len(contexts) > 1 and (self.vocab.n_points or not self.cfg.bin_tokens):
+            out = [self._decode([c], tokens, scale, question, hand, decode, temperature, generator, contacts)
+                   for c in contexts]
+            return out[-1][0], [b for _, (b,) in out]
+        B, D = len(contexts), self.binner.dim(hand)
+        ids = torch.tensor([self.fmt.grasp_prompt(question, hand, c) for c in contexts])
+        x = self.embed(ids, tokens.expand(B, -1, -1), scale.reshape(-1)[:1].expand(B))
         entries: list[int] = []
         if decode == "parallel" and not self.vocab.n_points:
             h, _ = self.hidden(x)
@@ -302,37 +305,24 @@ class GraspLLM(nn.Module):
             if self.vocab.n_points:
                 entries, h, cache = self._ar_contacts([], cache, tokens, hand, contacts, temperature, generator)
         if decode == "parallel":
-            lg = self.allowed_bins(self.parallel_logits(h[:, -1], hand)[0])
-            return entries, self._pick(lg, temperature, generator).numpy()
-        return entries, np.array(self._ar_bins(h, cache, D, temperature, generator)[0], dtype=np.int64)
+            bins = self._pick(self.allowed_bins(self.parallel_logits(h[:, -1], hand)), temperature, generator).numpy()
+        elif self.cfg.bin_tokens:
+            bins = self._ar_bin_tokens(h, cache, D, temperature, generator)[0].numpy()
+        else:
+            bins = np.array([self._ar_text_bins(h, cache, D, temperature, generator)[0]], dtype=np.int64)
+        if self.cfg.context_k:
+            from .context import absolute
+
+            bins = [absolute(b, self.fmt.context_ref(hand, c), self.cfg.n_bins) for b, c in zip(bins, contexts)]
+        return entries, list(bins)
 
     @torch.no_grad()
     def decode_candidates(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
                           contexts: list[list], decode: str = "ar", temperature: float = 0.0,
                           generator: torch.Generator | None = None) -> list[np.ndarray]:
         """Bins (D,) of one grasp per retrieved context (a context model's candidates, `agent.propose`), decoded
-        as one batch: the prompts differ only in their context's bins, so they have one length. A model with
-        contact tokens decodes them one by one (its entries are per grasp)."""
-        from transformers import DynamicCache
-
-        from .context import absolute
-
-        hand = get_hand(hand).name
-        if not self.cfg.context_k or self.vocab.n_points or len(contexts) == 1:
-            return [self.decode_bins(tokens, scale, question, hand, decode, temperature, generator, context=c)
-                    for c in contexts]
-        if decode not in ("ar", "parallel"):
-            raise ValueError(f"decode must be 'ar' or 'parallel', got {decode!r}")
-        ids = torch.tensor([self.fmt.grasp_prompt(question, hand, c) for c in contexts])
-        B = len(contexts)
-        x = self.embed(ids, tokens.expand(B, -1, -1), scale.reshape(1).expand(B))
-        if decode == "parallel":
-            h, _ = self.hidden(x)
-            bins = self._pick(self.allowed_bins(self.parallel_logits(h[:, -1], hand)), temperature, generator)
-        else:
-            h, cache = self.hidden(x, cache=DynamicCache())
-            bins = self._ar_bin_tokens(h, cache, self.binner.dim(hand), temperature, generator)[0]
-        return [absolute(b, self.fmt.context_ref(hand, c), self.cfg.n_bins) for b, c in zip(bins.numpy(), contexts)]
+        as one batch (`_decode`)."""
+        return self._decode(contexts, tokens, scale, question, hand, decode, temperature, generator)[1]
 
     def decode_bins(self, tokens: torch.Tensor, scale: torch.Tensor, question: str, hand: str,
                     decode: str = "ar", temperature: float = 0.0, generator: torch.Generator | None = None,

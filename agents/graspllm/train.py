@@ -44,6 +44,8 @@ def pick(convs: list, n: int, rng: np.random.Generator) -> list:
 
 
 def build_sets(model: GraspLLM, ds, hands: list[str] | None, data: str = "", out: Path | None = None) -> dict:
+    """Stage 1, stage 2 and val sequences; a context model reads its index from `cfg.context_data` (else `data`)
+    and caches the contexts in `out`."""
     cfg = model.cfg
     rng = np.random.default_rng(cfg.seed)
     split = conversation_split(ds)
@@ -183,6 +185,8 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
     from mg_env.datasets import load_dataset
 
     cfg = get_config(config, **(overrides or {}))
+    if cfg.context_k and not cfg.context_data:  # the checkpoint names its index; the agent reads it from there
+        cfg = get_config(config, **{**(overrides or {}), "context_data": str(data)})
     torch.set_num_threads(cfg.threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,8 +202,6 @@ def train(config: str, data: str, out: str, hands: list[str] | None = None, over
         state = saved["state"]
         print(f"resuming from {out / 'state.pt'}: " + ", ".join(f"{k} step {v['step']}" for k, v in state.items()
                                                                    if isinstance(v, dict)))
-    if cfg.context_k and not cfg.context_data:
-        cfg.context_data = str(data)  # the checkpoint names its index; the agent reads it from there
     sets = build_sets(model, ds, hands, str(data), out)
     state["val_seqs"] = sets["val"]
     cache_path = out / "encoder_cache.pt"
