@@ -35,14 +35,14 @@ def test_unknown_engine_is_a_clear_error():
 
 
 def test_mujoco_config_set_through_gym_make_reaches_the_engine():
-    env = gym.make(ID, engine="mujoco", engine_config={"cone": "pyramidal", "sim_hz": 480, "solref": [0.01, 1]})
+    env = gym.make(ID, engine="mujoco", engine_config={"cone": "pyramidal", "sim_hz": 480, "solref": [0.015, 1]})
     try:
         scene = env.unwrapped.sim
-        assert scene.config == MujocoConfig(cone="pyramidal", sim_hz=480, solref=(0.01, 1))
+        assert scene.config == MujocoConfig(cone="pyramidal", sim_hz=480, solref=(0.015, 1))
         assert scene.model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
         assert scene.model.opt.timestep == pytest.approx(1 / 480)
         assert scene.substeps == 8  # 480 Hz / control_hz 60
-        assert list(scene.model.geom_solref[0]) == [0.01, 1.0]
+        assert list(scene.model.geom_solref[0]) == [0.015, 1.0]
     finally:
         env.close()
 

@@ -117,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         groups.setdefault((r["hand"], r["object_id"]), []).append(r)
     for group in tqdm(list(groups.values()), desc=f"{a.engine} verdicts (hand, object)"):
         cross_check_rows(group, a.engine)
-    result = {"dataset": str(a.dataset), "engine": a.engine, "per_hand": agreement(rows),
+    from mg_env.engines.mujoco import MujocoConfig
+
+    result = {"dataset": str(a.dataset), "engine": a.engine, "engine_config": MujocoConfig().to_dict(),
+              "per_hand": agreement(rows),
               "grasps": [{k: r[k] for k in ("grasp_id", *COLUMNS)} for r in rows]}
     if a.out:
         from mg_env.cache import atomic_write_json

@@ -72,11 +72,16 @@ class MujocoConfig:
     #                                (sum of its geoms') is where contact FORCE starts and `gap` (also summed)
     #                                detects further out without force; each geom gets margin 0, gap half this
     force_margin: float = 0.0  # m, pairs closer than this already push (MuJoCo `margin`, summed over the pair)
-    solref: tuple[float, float] = (0.02, 1.0)  # MuJoCo's default contact time constant (s) and damping ratio
-    solimp: tuple[float, ...] = (0.9, 0.95, 0.001, 0.5, 2.0)  # MuJoCo's default impedance. Soft: the fingers'
-    #     10 N m sink 2-9 mm into the reference objects under load (PhysX < 0.3 mm). Stiffer contacts,
-    #     solref (0.01, 1) + solimp (0.95, 0.99), sink 0.4-2.5 mm but agreed no better with PhysX on the
-    #     120 perturbed grasps (Allegro 0.95 vs 0.975) and made the verdict depend on the step again
+    solref: tuple[float, float] = (0.01, 1.0)  # contact time constant (s) and damping ratio: half MuJoCo's
+    #     default 0.02, still over the 2 engine steps (8.3 ms at 240 Hz) below which MuJoCo clamps it. PhysX
+    #     contacts are rigid (< 0.3 mm deep); MuJoCo's default let the fingers sink 1.7 / 9.4 / 6.2 mm
+    #     (Panda / Allegro / Shadow reference grasps) into the object under the loads, and the object then
+    #     slid out of the palm where PhysX held it. At 0.01 they sink 0.7 / 5.2 / 5.1 mm, and MuJoCo holds 42 of
+    #     the 83 Allegro v3 grasps it dropped (Shadow 7 / 16, Panda 15 / 42) while holding the same share of
+    #     the grasps PhysX drops (docs/mujoco.md, "Contact stiffness")
+    solimp: tuple[float, ...] = (0.9, 0.95, 0.001, 0.5, 2.0)  # MuJoCo's default impedance. Stiffer still,
+    #     solimp (0.95, 0.99) on top held 47 of the 83 and agreed the same on the golden set and the reference
+    #     grasps; solref (0.0085, 1) and (0.0125, 1) held fewer of the 83 (39, 34)
     multiccd: bool = True  # several contact points per convex pair (flat pad on a flat face), MuJoCo 4's default
     drive_armature: bool = True  # every driven joint gets armature h kv + h^2 kp (h = 1 / sim_hz): an explicit PD
     #                              force on (M + that) is exactly a backward-Euler (implicit) PD step, as PhysX
