@@ -47,6 +47,7 @@ BUILTIN_MODULES: dict[str, str] = {
     "graspllm": ".graspllm.agent",
     "refined": ".refiner.agent",
     "fitted": ".fitted",
+    "ranked": ".ranker",
 }
 
 
