@@ -20,6 +20,11 @@ POSITION_LIMIT = 0.5  # m, per axis
 ROTATION_LIMIT = np.pi + 1e-6  # rad, per component (float32 rounding of pi allowed)
 # How far a given rotation matrix may be from orthonormal: float32 matrices round-trip at ~1e-7.
 ROTATION_TOLERANCE = 1e-5
+# The judge's resolution: every grasp is judged as its float32 vector (the action space's dtype) rounded to
+# 5 decimals, 0.01 mm and 1e-5 rad, far below anything physical. Without it a float32 and a float64 copy of
+# one grasp (1e-8 apart) got different verdicts near a threshold (24 of 90 real test samples for one agent);
+# float32 keeps ~7 digits, so both copies round to the same numbers. The dataset stores these numbers.
+DECIMALS = 5
 
 
 def _real_array(value, field: str, flat: bool = True) -> np.ndarray:
@@ -80,6 +85,10 @@ class Grasp:
             )
         return cls(spec.name, v[:3], v[3:6], v[6:])
 
+    def rounded(self) -> "Grasp":
+        """The grasp as the judge sees it: its float32 vector rounded to DECIMALS (see there)."""
+        return Grasp.from_vector(self.hand, np.round(self.to_vector().astype(np.float64), DECIMALS))
+
     # --- matrices --------------------------------------------------------------------------
     def to_matrix(self) -> np.ndarray:
         """4x4 wrist pose in the object frame."""
@@ -102,7 +111,8 @@ class Grasp:
 
     # --- checking --------------------------------------------------------------------------
     def validated(self, strict: bool = False) -> tuple["Grasp", list[str]]:
-        """A checked copy, with joints clipped to their limits, and the names of clipped joints.
+        """A checked copy, `rounded` (as the judge sees it), with joints clipped to their limits, and the
+        names of clipped joints.
 
         Raises ValueError naming the field and the allowed range for anything that must not
         reach the physics engine: wrong lengths, NaN / inf, a wrist beyond +-POSITION_LIMIT, and
@@ -116,25 +126,27 @@ class Grasp:
             if not np.all(np.isfinite(arr)):
                 bad = [i for i in range(n) if not np.isfinite(arr[i])]
                 raise ValueError(f"grasp.{name} has non-finite values (NaN/inf) at indices {bad}; all must be finite")
-        if np.any(np.abs(self.rotation) > ROTATION_LIMIT):
+        g = self.rounded()
+        if np.any(np.abs(g.rotation) > ROTATION_LIMIT):
             raise ValueError(
-                f"grasp.rotation {np.round(self.rotation, 4).tolist()} is outside the allowed range "
+                f"grasp.rotation {np.round(g.rotation, 4).tolist()} is outside the allowed range "
                 f"[-pi, pi] rad per component (axis-angle vector, object frame)"
             )
-        if np.any(np.abs(self.position) > POSITION_LIMIT):
+        if np.any(np.abs(g.position) > POSITION_LIMIT):
             raise ValueError(
-                f"grasp.position {np.round(self.position, 4).tolist()} is outside the allowed range "
+                f"grasp.position {np.round(g.position, 4).tolist()} is outside the allowed range "
                 f"[-{POSITION_LIMIT}, {POSITION_LIMIT}] m per axis (object frame)"
             )
         lo, hi = spec.joint_limits[:, 0], spec.joint_limits[:, 1]
-        outside = [i for i in range(spec.n_joints) if not lo[i] - 1e-9 <= self.joints[i] <= hi[i] + 1e-9]
+        tol = 0.5 * 10.0 ** -DECIMALS + 1e-9  # a joint at its limit may round past it by half the last decimal
+        outside = [i for i in range(spec.n_joints) if not lo[i] - tol <= g.joints[i] <= hi[i] + tol]
         if outside and strict:
             i = outside[0]
             raise ValueError(
-                f"grasp.joints[{i}] ({spec.joint_names[i]}) = {self.joints[i]:.4f} is outside its limits "
+                f"grasp.joints[{i}] ({spec.joint_names[i]}) = {g.joints[i]:.4f} is outside its limits "
                 f"[{lo[i]:.4f}, {hi[i]:.4f}]" + (f" (and {len(outside) - 1} more)" if len(outside) > 1 else "")
             )
-        clipped = Grasp(spec.name, self.position.copy(), self.rotation.copy(), np.clip(self.joints, lo, hi))
+        clipped = Grasp(spec.name, g.position.copy(), g.rotation.copy(), np.clip(g.joints, lo, hi))
         return clipped, [spec.joint_names[i] for i in outside]
 
 

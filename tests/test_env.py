@@ -379,3 +379,24 @@ def test_record_keeps_the_trial_poses():
     assert len(frames) == info["sim_time"] * env.unwrapped.physics.control_hz + 1
     assert set(frames[0]["links"]) == set(mg_env.get_hand("panda").tree.links)
     assert frames[0]["object"].shape == (4, 4)
+
+
+def test_a_float32_and_a_float64_copy_of_one_grasp_are_judged_the_same():
+    """The judge sees the float32 vector rounded to DECIMALS: copies 1e-8 apart get one verdict."""
+    from mg_env.grasp import DECIMALS
+
+    obj, g = good_grasps()["allegro"]
+    g64 = Grasp("allegro", g.position + 3.3e-9, g.rotation - 2.7e-9, g.joints + 1.1e-9)  # not float32-exact
+    g32 = Grasp.from_vector("allegro", g64.to_vector())
+    assert not np.array_equal(g64.position, g32.position)
+    v64, v32 = g64.validated()[0], g32.validated()[0]
+    assert v64 == v32 and np.array_equal(v64.position, np.round(v64.position, DECIMALS))
+    env = gym.make("MultiGrasp-Allegro-v0", objects=[obj], split=None, metrics=None)
+    try:
+        infos = []
+        for grasp in (g64, g32):
+            env.reset(seed=0, options={"object": obj})
+            infos.append(env.step(grasp)[4])
+        assert infos[0]["success"] == infos[1]["success"] and infos[0]["drift"] == infos[1]["drift"]
+    finally:
+        env.close()

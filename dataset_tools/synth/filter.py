@@ -6,8 +6,8 @@ rule for the env and the dataset, see mg_env.physics) and, with `robust_k` = K >
 holds in all K perturbed trials of `mg_env.robust.robust_verdict` (a label with a margin: the
 verdict then survives the last-bit differences between machines). The perturbations are seeded by
 the grasp's own numbers (`grasp_seed`), so the same grasp meets the same perturbations everywhere.
-Grasp vectors are rounded to DECIMALS before the test, so the stored vector, the tested vector and
-the conversation text are the same numbers.
+Grasp vectors are rounded to `mg_env.grasp.DECIMALS` (`Grasp.rounded`, what the env judges) before the test,
+so the stored vector, the tested vector and the conversation text are the same numbers.
 """
 from __future__ import annotations
 
@@ -16,11 +16,10 @@ import zlib
 import numpy as np
 
 from mg_env.envs.grasp_env import MultiGraspEnv
-from mg_env.grasp import Grasp
+from mg_env.grasp import DECIMALS, Grasp
 from mg_env.metrics.penetration import initial_penetration
 from mg_env.robust import robust_verdict
 
-DECIMALS = 5  # 0.01 mm / 1e-5 rad
 INFO_KEYS = ("success", "failure", "lift_height", "drift", "rotation", "max_penetration", "n_contacts",
              "fingers_in_contact", "contact_links", "clipped_joints", "closed_grasp")
 
@@ -29,11 +28,6 @@ def grasp_seed(g: Grasp) -> int:
     """A seed from the grasp's rounded numbers: equal grasps meet equal perturbations on any machine."""
     v = np.round(np.asarray(g.to_vector(), dtype=np.float64), DECIMALS)
     return zlib.crc32(g.hand.encode() + v.tobytes())
-
-
-def rounded(g: Grasp) -> Grasp:
-    v = np.round(np.asarray(g.to_vector(), dtype=np.float64), DECIMALS)
-    return Grasp.from_vector(g.hand, v)
 
 
 class PhysicsFilter:
@@ -48,9 +42,9 @@ class PhysicsFilter:
         self.n_tested = self.n_success = self.n_kept = 0
 
     def prepared(self, grasp: Grasp) -> Grasp:
-        """The grasp exactly as `test` hands it to the env: rounded, validated (joints clipped), rounded."""
-        g, _ = rounded(grasp).validated()
-        return rounded(g)
+        """The grasp exactly as `test` hands it to the env: validated (rounded, joints clipped), rounded."""
+        g, _ = grasp.validated()
+        return g.rounded()
 
     def placeable(self, grasp: Grasp) -> bool:
         """The env's first check without a trial: the initial penetration it will measure

@@ -5,7 +5,7 @@ contacts, the detailed or general contact text). Types: "single" (one grasp ques
 "mix" (describe the object, then grasp it), "cross_hand" (grasp with one hand, then with another).
 Answers hold the grasp as `<hand:NAME> <grasp>v1 v2 ...</grasp>`, each value printed with
 `format_value` (5 decimals); `parse_answer` gives back exactly the stored vector (stored vectors
-are rounded to the same 5 decimals, see filter.DECIMALS).
+are rounded to the same 5 decimals, see mg_env.grasp.DECIMALS).
 
 `rewrite` (off by default) is the hook for an external LLM that rewrites the human turns of a
 conversation; it gets (text, context dict) and returns text. Answers are never rewritten.
