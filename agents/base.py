@@ -33,7 +33,7 @@ DEFAULT_CHECKPOINTS: dict[str, str] = {
     "cvae": "cvae_v0h",                 # the CVAE baseline trained on v0h
     "diffusion": "diffusion_v1",        # the diffusion baseline (SceneDiffuser-style) trained on v1
     "refined": "refiner_v3",            # the PPO refiner for a v0h-retrieval base (+11.9 points there)
-    "ranked": "ranker_v3",              # the hold classifier over retrieval's transfers: v3 train labels, chosen on v3 val
+    "ranked": "ranker_v4",              # the hold classifier over retrieval's transfers, labels with a margin; chosen on v3 val
 }
 # Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
 BUILTIN_MODULES: dict[str, str] = {

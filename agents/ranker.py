@@ -97,6 +97,7 @@ def load_scorers(folder: str | Path) -> dict[str, HoldScorer]:
 
 
 def scores(scorer: HoldScorer, grasps: list[Grasp], points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The scorer's log-odds of holding for each grasp on one observed cloud."""
     tree = cKDTree(np.asarray(points, np.float64))
     wc = getattr(scorer, "with_fit_cost", True)
     x = torch.from_numpy(np.stack([grasp_features(g, points, normals, tree, wc) for g in grasps]))
@@ -109,7 +110,7 @@ class Ranked(Agent):
     """A base agent's candidates, the one the learned hold classifier scores highest. Options: base
     (agent name, "retrieval"), base_args (its options, a dict), base_checkpoint (its folder), n_candidates
     (8: proposals per grasp, as the `fitted` wrapper's); the checkpoint is the ranker's folder
-    (agents.train_ranker's output, default `agents/checkpoints/ranker_v2`)."""
+    (agents.train_ranker's output, default `agents/checkpoints/ranker_v4`)."""
 
     checkpoint_only = True
 

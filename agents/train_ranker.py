@@ -9,6 +9,9 @@ One file, arguments at the top (CleanRL style).
   `env.step` (the default trial) on the request's object. Appends one line per request to
   OUT/labels.<shard>.jsonl; a run stopped and started again skips the requests already there. `--shard i/n`
   takes every n-th (hand, object) pair, so n processes label disjoint parts. The test split is never read.
+- `margin` (optional): every labelled transfer that held once is judged again under MARGIN_K seeded perturbations
+  (`mg_env.robust.robust_verdict`, stopping at the first failure); OUT/margins.<shard>.jsonl, resumable.
+  `fit --target margin` then counts as held only a transfer that held in all of them (a label with a margin).
 - `fit`: features of every labelled transfer (`grasp_features` on the request's observed cloud), one
   HoldScorer per hand trained by Adam on the train labels, for each weight decay of WEIGHT_DECAYS; kept: the
   one whose top-scored transfer holds most often on the val requests (ties: lower val loss). Writes
@@ -35,17 +38,21 @@ EPOCHS = 300  # full-batch Adam steps: the loss flattens by ~200 on a few thousa
 LR = 3e-3  # Adam's step on standardised features
 WEIGHT_DECAYS = (1e-4, 1e-3, 1e-2)  # L2 strengths tried (chosen on val): few labels per feature for Shadow
 DROPOUT = 0.1
+MARGIN_K = 2  # perturbed trials per transfer that held once (`margin`): 2 of the robust verdict's 8 perturbations,
+#               about one labelling's cost again, enough to tell a grasp on a knife's edge (robust ~0.5) from a firm one
+TARGETS = ("held", "margin")
 
 
 @dataclass
 class Args:
-    command: str = arg("", "label | fit", required=True, choices=("label", "fit"))
+    command: str = arg("", "label | margin | fit", required=True, choices=("label", "margin", "fit"))
     dataset: str = arg("multigraspset_v2", "dataset folder or a shipped dataset's name")
     out: str = arg("outputs/ranker", "labels and checkpoint folder")
     shard: str = arg("0/1", "label: i/n takes every n-th (hand, object) pair from the i-th")
     source: str = arg("all", "label: only objects of this source (mg_env.objects.list_objects: procedural, real, all)",
                       choices=("all", "procedural", "real"))
     seed: int = arg(0, "which requests are labelled, and the MLP's initialisation", type=int_at_least(0))
+    target: str = arg("held", "fit: held = held once; margin = held once and in the MARGIN_K perturbed trials", choices=TARGETS)
     threads: int = arg(1, "torch threads", type=int_at_least(1))
 
 
@@ -65,6 +72,15 @@ def requests(ds, seed: int) -> list:
     return out
 
 
+def shard_of(a: Args) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in a.shard.split("/"))
+        assert 0 <= i < n
+    except (ValueError, AssertionError):
+        raise UsageError(f"--shard must be i/n with 0 <= i < n, got {a.shard!r}") from None
+    return i, n
+
+
 def label(a: Args) -> None:
     from tqdm import tqdm
 
@@ -74,11 +90,7 @@ def label(a: Args) -> None:
     from mg_env.datasets import load_dataset, resolve_dataset
     from mg_env.envs.grasp_env import MultiGraspEnv
 
-    try:
-        i, n = (int(x) for x in a.shard.split("/"))
-        assert 0 <= i < n
-    except (ValueError, AssertionError):
-        raise UsageError(f"--shard must be i/n with 0 <= i < n, got {a.shard!r}") from None
+    i, n = shard_of(a)
     out = make_folder(a.out)
     path = out / f"labels.{i}.jsonl"
     done = {r["id"] for r in read_records(path, repair=True)}
@@ -104,6 +116,50 @@ def label(a: Args) -> None:
                              "held": held})
     for e in envs.values():
         e.close()
+
+
+def margin(a: Args) -> None:
+    from tqdm import tqdm
+
+    from agents.evaluate import append_record, read_records
+    from mg_env.envs.grasp_env import MultiGraspEnv
+    from mg_env.grasp import Grasp
+    from mg_env.robust import robust_verdict
+
+    i, n = shard_of(a)
+    out = Path(a.out)
+    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
+    if not records:
+        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
+    path = out / f"margins.{i}.jsonl"
+    done = {r["id"] for p in sorted(out.glob("margins.*.jsonl")) for r in read_records(p, repair=p == path)}
+    todo = [r for r in records[i::n] if r["id"] not in done]
+    envs: dict[str, MultiGraspEnv] = {}
+    for r in tqdm(todo, desc=f"margins of held transfers (shard {a.shard})"):
+        if r["hand"] not in envs:
+            envs[r["hand"]] = MultiGraspEnv(hand=r["hand"], objects=sorted({x["object"] for x in records if x["hand"] == r["hand"]}),
+                                            split=None, metrics=None)
+        env = envs[r["hand"]]
+        env.reset(seed=0, options={"object": r["object"]})
+        m = [robust_verdict(env, Grasp.from_vector(r["hand"], v), k=MARGIN_K, seed=0, stop_on_failure=True)["robustness"]
+             if h else 0.0 for v, h in zip(r["grasps"], r["held"])]
+        append_record(path, {"id": r["id"], "margin": m})
+    for e in envs.values():
+        e.close()
+
+
+def with_target(records: list[dict], out: Path, target: str) -> list[dict]:
+    """The records with `held` as the fit's target: as labelled, or (margin) held in the perturbed trials too."""
+    from agents.evaluate import read_records
+
+    if target == "held":
+        return records
+    margins = {r["id"]: r["margin"] for p in sorted(out.glob("margins.*.jsonl")) for r in read_records(p)}
+    missing = [r["id"] for r in records if r["id"] not in margins]
+    if missing:
+        raise UsageError(f"{out}: {len(missing)} labelled requests have no margins (e.g. {missing[0]}); "
+                         "run `python -m agents.train_ranker --command margin` first")
+    return [{**r, "held": [bool(h and m >= 1.0) for h, m in zip(r["held"], margins[r["id"]])]} for r in records]
 
 
 def features(records: list[dict]) -> dict[str, dict[str, list]]:
@@ -190,6 +246,7 @@ def fit(a: Args) -> None:
     records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
     if not records:
         raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
+    records = with_target(records, out, a.target)
     if not any(r["split"] == "val" for r in records):
         raise UsageError(f"{out}: no val requests among the labels; the choice is made on val "
                          "(label a dataset with a val split)")
@@ -213,7 +270,7 @@ def fit(a: Args) -> None:
     atomic_write_json(out / "config.json", {
         "args": asdict(a), "dataset": a.dataset, "hidden": HIDDEN, "dropout": DROPOUT, "epochs": EPOCHS, "lr": LR,
         "weight_decays": list(WEIGHT_DECAYS), "clip_cm": CLIP_CM, "touch_cm": TOUCH_CM, "fit_cost": True, "cost_cap": COST_CAP, "per_pair": PER_PAIR,
-        "val_per_pair": VAL_PER_PAIR, "n_candidates": N_CANDIDATES,
+        "val_per_pair": VAL_PER_PAIR, "n_candidates": N_CANDIDATES, "target": a.target, "margin_k": MARGIN_K,
         "n_features": {h: int(len(data[h]["x"][0])) for h in data}, "requests": len(records),
         "chosen": chosen, "tried": tried, "features_wall_s": t_feat,
         "fit_wall_s": time.time() - t0 - t_feat, "fit_cpu_s": time.process_time() - c0})
@@ -223,7 +280,7 @@ def fit(a: Args) -> None:
 def main(argv: list[str] | None = None) -> int:
     a = Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
     torch.set_num_threads(a.threads)
-    (label if a.command == "label" else fit)(a)
+    {"label": label, "margin": margin, "fit": fit}[a.command](a)
     return 0
 
 

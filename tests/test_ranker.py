@@ -84,6 +84,17 @@ def test_trainer_labels_by_physics_resumes_fits_and_the_agent_loads(tmp_path, is
     cfg = json.loads((out / "config.json").read_text())
     hand = recs[0]["hand"]
     assert set(cfg["n_features"]) == {hand} and cfg["chosen"][hand]["weight_decay"] in cfg["weight_decays"]
+    # a label with a margin: the transfers that held once, judged again under perturbations; never more held
+    assert train_ranker(["--command", "margin", "--out", str(out)]) == 0
+    margins = read_records(out / "margins.0.jsonl")
+    assert [m["id"] for m in margins] == [r["id"] for r in recs]
+    from agents.train_ranker import with_target
+
+    strict = with_target(read_records(out / "labels.0.jsonl"), out, "margin")
+    assert all(not m or h for r, s_ in zip(recs, strict) for h, m in zip(r["held"], s_["held"]))
+    assert all(m == 0.0 for r, mr in zip(recs, margins) for h, m in zip(r["held"], mr["margin"]) if not h)
+    assert train_ranker(["--command", "fit", "--dataset", str(FIXTURE), "--out", str(out), "--target", "margin"]) == 0
+    assert json.loads((out / "config.json").read_text())["target"] == "margin"
     agent = make_agent("ranked", checkpoint=out, base_args={"dataset": str(FIXTURE), "cache": False})
     obs = observe(hand, recs[0]["object"])
     obs["instruction"] = recs[0]["instruction"]
