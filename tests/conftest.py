@@ -1,6 +1,10 @@
+import fcntl
+from contextlib import contextmanager
+
 import pytest
 
 import mg_env.objects as O
+from mg_env.cache import LOCK_FILE
 
 
 @pytest.fixture
@@ -11,3 +15,16 @@ def isolated_library(tmp_path, monkeypatch):
     O.load_asset.cache_clear()
     yield
     O.load_asset.cache_clear()
+
+
+@pytest.fixture
+def held_lock():
+    """What a running long job holds on its output folder (mg_env.cache): the lock, with its owner's line."""
+    @contextmanager
+    def hold(folder, owner="pid 12345 since now"):
+        with open(folder / LOCK_FILE, "a+") as held:
+            fcntl.flock(held, fcntl.LOCK_EX)
+            held.write(owner + "\n")
+            held.flush()
+            yield
+    return hold

@@ -1,7 +1,6 @@
 """The dataset build and recheck commands as a careless user meets them (issue 9): the folder is
 locked, owned, finished only by its manifest, built with one set of parameters; bad arguments and
 user errors give one clear line."""
-import fcntl
 import json
 import re
 import shutil
@@ -83,13 +82,10 @@ def test_foreign_folder_is_not_overwritten(tmp_path, capsys):
     assert (mine / "README.md").read_text() == "my notes"
 
 
-def test_second_writer_is_refused(tmp_path, capsys):
+def test_second_writer_is_refused(tmp_path, capsys, held_lock):
     out = tmp_path / "ds"
     out.mkdir()
-    with open(out / ".lock", "a+") as held:  # what a running build holds
-        fcntl.flock(held, fcntl.LOCK_EX)
-        held.write("pid 12345 since now\n")
-        held.flush()
+    with held_lock(out):  # what a running build holds
         assert run(B.main, TINY + ["--out", str(out)]) == 2
         assert "is being written by another build (pid 12345" in _one_line_error(capsys)
     assert not (out / "shards").exists()

@@ -125,18 +125,13 @@ def test_merge_most_takes_each_pair_from_the_shard_that_kept_most(tmp_path):
     assert picked["mug_000"] == {"allegro": a, "shadow": a, "panda": b} and set(picked["cube_6cm"].values()) == {a}
 
 
-def test_a_second_rejudge_into_one_folder_is_refused(tmp_path, capsys):
-    import fcntl
-
+def test_a_second_rejudge_into_one_folder_is_refused(tmp_path, capsys, held_lock):
     from dataset_tools.rejudge import main
     from mg_env.cli import run
 
     out = tmp_path / "dst"
     out.mkdir()
-    with open(out / ".lock", "a+") as held:  # what a running rejudge holds
-        fcntl.flock(held, fcntl.LOCK_EX)
-        held.write("pid 12345 since now\n")
-        held.flush()
+    with held_lock(out):  # what a running rejudge holds
         assert run(main, [str(FIXTURE), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "is being written by another rejudge (pid 12345" in err and err.count("\n") == 1, err
