@@ -109,27 +109,20 @@ def scores(scorer: HoldScorer, grasps: list[Grasp], points: np.ndarray, normals:
 class Ranked(Agent):
     """A base agent's candidates, the one the learned hold classifier scores highest. Options: base
     (agent name, "retrieval"), base_args (its options, a dict), base_checkpoint (its folder), n_candidates
-    (8: proposals per grasp, as the `fitted` wrapper's), min_hold (None, or a probability in (0, 1): the
-    base's first candidate the classifier gives at least this chance of holding, else the highest scored;
-    the base's order carries what the classifier does not read, e.g. retrieval's nearness in shape and
-    instruction); the checkpoint is the ranker's folder (agents.train_ranker's output, default
-    `agents/checkpoints/ranker_v4`)."""
+    (8: proposals per grasp, as the `fitted` wrapper's); the checkpoint is the ranker's folder
+    (agents.train_ranker's output, default `agents/checkpoints/ranker_v4`)."""
 
     checkpoint_only = True
 
     def __init__(self, model: dict[str, HoldScorer], base: Agent | str = "retrieval", base_args: dict | None = None,
-                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, min_hold: float | None = None):
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES):
         if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"ranked agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
-        if min_hold is not None and (isinstance(min_hold, bool) or not isinstance(min_hold, (int, float))
-                                     or not 0.0 < min_hold < 1.0):
-            raise ValueError(f"ranked agent: min_hold must be None or a probability in (0, 1), got {min_hold!r}")
         if base_args is not None and not isinstance(base_args, dict):
             raise ValueError(f"ranked agent: base_args must be a dict of the base's options, got {base_args!r}")
         if isinstance(base, str):
             base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
         self.base, self.scorers, self.n_candidates = base, model, int(n_candidates)
-        self.min_logit = None if min_hold is None else float(np.log(min_hold / (1.0 - min_hold)))
         self.hands = tuple(h for h in base.hands if h in model)
         self.name = f"{base.name}+ranker"
         self.counts = {"grasps": 0, "first_kept": 0}
@@ -150,9 +143,7 @@ class Ranked(Agent):
         hand = self.check_hand(hand_of(obs))
         proposals = candidates(self.base, obs, self.n_candidates)
         s = scores(self.scorers[get_hand(hand).name], proposals, obs["points"], obs["normals"])
-        likely = np.flatnonzero(s >= self.min_logit) if self.min_logit is not None else []
-        # argmax takes the first of equals: the base's order breaks ties
-        best = int(likely[0]) if len(likely) else int(np.argmax(s))
+        best = int(np.argmax(s))  # argmax takes the first of equals: the base's order breaks ties
         self.counts["grasps"] += 1
         self.counts["first_kept"] += best == 0
         return proposals[best]

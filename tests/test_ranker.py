@@ -67,20 +67,6 @@ def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(mon
         Ranked({"allegro": None}, base=Fixed(props), n_candidates=0)
 
 
-def test_ranked_with_min_hold_keeps_the_bases_first_likely_candidate(monkeypatch):
-    obj, g = good_grasps()["allegro"]
-    obs = observe("allegro", obj)
-    props = [Grasp("allegro", g.position + np.array([0.0, 0.0, dz]), g.rotation, g.joints) for dz in (0.3, 0.0, 0.2)]
-    agent = Ranked({"allegro": None}, base=Fixed(props), min_hold=0.6)  # log-odds 0.405
-    monkeypatch.setattr("agents.ranker.scores", lambda scorer, grasps, p, n: np.array([0.1, 0.5, 2.0]))
-    assert agent.act(obs) is props[1]  # the first above 0.6, not the highest
-    monkeypatch.setattr("agents.ranker.scores", lambda scorer, grasps, p, n: np.array([-3.0, 0.2, -1.0]))
-    assert agent.act(obs) is props[1]  # none above: the highest
-    for bad in (0.0, 1.0, True, "0.5"):
-        with pytest.raises(ValueError, match="min_hold"):
-            Ranked({"allegro": None}, base=Fixed(props), min_hold=bad)
-
-
 @pytest.mark.slow
 def test_trainer_labels_by_physics_resumes_fits_and_the_agent_loads(tmp_path, isolated_library):
     out = tmp_path / "ranker"
