@@ -46,6 +46,19 @@ def candidates(base: Agent, obs: dict, n: int) -> list[Grasp]:
     return [base.act(obs)]
 
 
+def wrapped_base(wrapper: str, base: Agent | str, base_args: dict | None, base_checkpoint: str | None,
+                 n_candidates: int) -> tuple[Agent, int]:
+    """The base agent of a wrapper over its candidates (`fitted`, `ranked`), built from its name where given one,
+    and n_candidates checked; errors name the wrapper and the option."""
+    if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
+        raise ValueError(f"{wrapper} agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
+    if base_args is not None and not isinstance(base_args, dict):
+        raise ValueError(f"{wrapper} agent: base_args must be a dict of the base's options, got {base_args!r}")
+    if isinstance(base, str):
+        base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
+    return base, int(n_candidates)
+
+
 def contact_targets(base: Agent, obs: dict, proposals: list[Grasp]) -> list[dict[str, np.ndarray]] | None:
     """The base's predicted contact regions of its one proposal ({finger: (k, 3) cloud points}, the targets
     `fit_grasps` takes), or None where it predicts no contacts (they describe its last `act` only)."""
@@ -65,20 +78,14 @@ class Fitted(Agent):
     def __init__(self, base: Agent | str = "retrieval", base_args: dict | None = None,
                  base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, rank: str = "before",
                  contacts: bool = True):
-        if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
-            raise ValueError(f"fitted agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
         if rank not in RANKS:
             raise ValueError(f"fitted agent: rank must be one of {list(RANKS)}, got {rank!r}")
         if not isinstance(contacts, bool):
             raise ValueError(f"fitted agent: contacts must be true or false, got {contacts!r}")
         self.rank, self.contacts = rank, contacts
-        if base_args is not None and not isinstance(base_args, dict):
-            raise ValueError(f"fitted agent: base_args must be a dict of the base's options, got {base_args!r}")
-        if isinstance(base, str):
-            base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
-        self.base, self.n_candidates = base, int(n_candidates)
-        self.hands = base.hands
-        self.name = f"{base.name}+fit"
+        self.base, self.n_candidates = wrapped_base("fitted", base, base_args, base_checkpoint, n_candidates)
+        self.hands = self.base.hands
+        self.name = f"{self.base.name}+fit"
         self.counts = {"grasps": 0, "candidates": 0, "fitted": 0, "kept_proposal": 0, "contact_targeted": 0}
         self.t_fit = 0.0
         self.seed(0)

@@ -30,8 +30,8 @@ from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 from mg_env.hands.surface import hand_points
 
-from .base import Agent, hand_of, make_agent, register_agent
-from .fitted import N_CANDIDATES, candidates
+from .base import Agent, hand_of, register_agent
+from .fitted import N_CANDIDATES, candidates, wrapped_base
 from .fitting import fit_cost
 
 CLIP_CM = 3.0  # cm: a link farther than 3 cm from the cloud is off the object; nearer, how near matters
@@ -116,15 +116,10 @@ class Ranked(Agent):
 
     def __init__(self, model: dict[str, HoldScorer], base: Agent | str = "retrieval", base_args: dict | None = None,
                  base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES):
-        if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
-            raise ValueError(f"ranked agent: n_candidates must be an integer >= 1, got {n_candidates!r}")
-        if base_args is not None and not isinstance(base_args, dict):
-            raise ValueError(f"ranked agent: base_args must be a dict of the base's options, got {base_args!r}")
-        if isinstance(base, str):
-            base = make_agent(base, checkpoint=base_checkpoint, **(base_args or {}))
-        self.base, self.scorers, self.n_candidates = base, model, int(n_candidates)
-        self.hands = tuple(h for h in base.hands if h in model)
-        self.name = f"{base.name}+ranker"
+        self.base, self.n_candidates = wrapped_base("ranked", base, base_args, base_checkpoint, n_candidates)
+        self.scorers = model
+        self.hands = tuple(h for h in self.base.hands if h in model)
+        self.name = f"{self.base.name}+ranker"
         self.counts = {"grasps": 0, "first_kept": 0}
         self.seed(0)
 

@@ -27,13 +27,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agents.fitted import N_CANDIDATES  # the `fitted` / `ranked` wrappers' proposals per grasp
 from mg_env.cache import atomic_write_bytes, atomic_write_json
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
 PER_PAIR = 2  # train requests per (hand, object): 616 pairs x 2 x 8 transfers ~ 10 K trials, ~10 wall min on 2 cores;
 #               a pair's requests differ in instruction, so retrieval's neighbours differ too
 VAL_PER_PAIR = 4  # val has 49 pairs only: 4 requests each give ~200 requests for the choice
-N_CANDIDATES = 8  # the `fitted` / `ranked` wrappers' proposals per grasp
 EPOCHS = 300  # full-batch Adam steps: the loss flattens by ~200 on a few thousand labels per hand
 LR = 3e-3  # Adam's step on standardised features
 WEIGHT_DECAYS = (1e-4, 1e-3, 1e-2)  # L2 strengths tried (chosen on val): few labels per feature for Shadow
@@ -98,9 +98,10 @@ def label(a: Args) -> None:
     from mg_env.objects import list_objects
 
     allowed = set(list_objects(source=a.source))
-    pairs = sorted({(s.hand, s.object_id) for s in requests(ds, a.seed) if s.object_id in allowed})[i::n]
+    asked = requests(ds, a.seed)
+    pairs = sorted({(s.hand, s.object_id) for s in asked if s.object_id in allowed})[i::n]
     mine = set(pairs)
-    todo = [s for s in requests(ds, a.seed) if (s.hand, s.object_id) in mine and s.id not in done]
+    todo = [s for s in asked if (s.hand, s.object_id) in mine and s.id not in done]
     agent = RetrievalAgent(dataset=str(resolve_dataset(a.dataset)), leave_out_query=True)
     envs: dict[str, MultiGraspEnv] = {}
     for s in tqdm(todo, desc=f"labelling transfers (shard {a.shard})"):
@@ -118,6 +119,16 @@ def label(a: Args) -> None:
         e.close()
 
 
+def read_labels(out: Path) -> list[dict]:
+    """Every shard's labelled requests in OUT (what `label` wrote); a clear error where there are none."""
+    from agents.evaluate import read_records
+
+    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
+    if not records:
+        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
+    return records
+
+
 def margin(a: Args) -> None:
     from tqdm import tqdm
 
@@ -128,9 +139,7 @@ def margin(a: Args) -> None:
 
     i, n = shard_of(a)
     out = Path(a.out)
-    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
-    if not records:
-        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
+    records = read_labels(out)
     path = out / f"margins.{i}.jsonl"
     done = {r["id"] for p in sorted(out.glob("margins.*.jsonl")) for r in read_records(p, repair=p == path)}
     todo = [r for r in records[i::n] if r["id"] not in done]
@@ -239,14 +248,10 @@ def fit_hand(d: dict, weight_decay: float, seed: int):
 
 
 def fit(a: Args) -> None:
-    from agents.evaluate import read_records
     from agents.ranker import CLIP_CM, COST_CAP, HIDDEN, TOUCH_CM
 
     out = Path(a.out)
-    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
-    if not records:
-        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
-    records = with_target(records, out, a.target)
+    records = with_target(read_labels(out), out, a.target)
     if not any(r["split"] == "val" for r in records):
         raise UsageError(f"{out}: no val requests among the labels; the choice is made on val "
                          "(label a dataset with a val split)")
