@@ -15,7 +15,10 @@ nearest cloud point (negative behind the cloud's surface, by that point's normal
 minimum, the share of points touching and the share inside; the cloud's centroid and extents in the wrist
 frame; the joints as a fraction of their ranges; the `fitted` wrapper's hand-made cost (`fit_cost`: finger gaps
 plus excess penetration), so that the classifier starts from what that ranking knows. A small MLP per hand (`HoldScorer`) maps them to the
-log-odds of holding; the candidate of highest score is returned (the base's order breaks ties).
+log-odds of holding; the candidate of highest score is returned (the base's order breaks ties). With
+`order_weight` w > 0 the j-th of the base's candidates (0 = its first) is scored log-odds - w * j: the classifier
+does not read the instruction, the base's order does (retrieval's nearest transfers are nearest in shape and
+instruction), and w says how much of that order the ranking keeps (chosen on val by `agents.tune_ranked`).
 """
 from __future__ import annotations
 
@@ -105,17 +108,27 @@ def scores(scorer: HoldScorer, grasps: list[Grasp], points: np.ndarray, normals:
         return scorer(x).numpy()
 
 
+def pick(log_odds: np.ndarray, order_weight: float = 0.0) -> int:
+    """The candidate of highest log-odds - order_weight * (its place in the base's order); argmax takes the
+    first of equals, so the base's order breaks ties."""
+    return int(np.argmax(np.asarray(log_odds, np.float64) - order_weight * np.arange(len(log_odds))))
+
+
 @register_agent("ranked")
 class Ranked(Agent):
     """A base agent's candidates, the one the learned hold classifier scores highest. Options: base
     (agent name, "retrieval"), base_args (its options, a dict), base_checkpoint (its folder), n_candidates
-    (8: proposals per grasp, as the `fitted` wrapper's); the checkpoint is the ranker's folder
-    (agents.train_ranker's output, default `agents/checkpoints/ranker_v4`)."""
+    (8: proposals per grasp, as the `fitted` wrapper's), order_weight (0.0, >= 0: log-odds of holding that one
+    place down the base's order costs; 0 = the classifier alone, module docstring); the checkpoint is the
+    ranker's folder (agents.train_ranker's output, default `agents/checkpoints/ranker_v4`)."""
 
     checkpoint_only = True
 
     def __init__(self, model: dict[str, HoldScorer], base: Agent | str = "retrieval", base_args: dict | None = None,
-                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES):
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, order_weight: float = 0.0):
+        if isinstance(order_weight, bool) or not isinstance(order_weight, (int, float)) or not 0 <= order_weight < float("inf"):
+            raise ValueError(f"ranked agent: order_weight must be a finite number >= 0, got {order_weight!r}")
+        self.order_weight = float(order_weight)
         self.base, self.n_candidates = wrapped_base("ranked", base, base_args, base_checkpoint, n_candidates)
         self.scorers = model
         self.hands = tuple(h for h in self.base.hands if h in model)
@@ -138,7 +151,7 @@ class Ranked(Agent):
         hand = self.check_hand(hand_of(obs))
         proposals = candidates(self.base, obs, self.n_candidates)
         s = scores(self.scorers[get_hand(hand).name], proposals, obs["points"], obs["normals"])
-        best = int(np.argmax(s))  # argmax takes the first of equals: the base's order breaks ties
+        best = pick(s, self.order_weight)
         self.counts["grasps"] += 1
         self.counts["first_kept"] += best == 0
         return proposals[best]

@@ -80,6 +80,10 @@ class RetrievalAgent(Agent):
         if self.config["leave_out_query"]:
             mine &= ix["object"] != obs.get("object")
         mine = np.flatnonzero(mine)
+        if len(mine) == 0:
+            raise ValueError(f"retrieval: the index holds no {hand} grasp" + (
+                f" of an object other than the observed {obs.get('object')!r} (leave_out_query)"
+                if self.config["leave_out_query"] else ""))
         d_shape = np.linalg.norm(ix["descriptor"][mine] - shape_descriptor(obs["points"]), axis=1) / float(ix["shape_norm"])
         if self.config["text_weight"] > 0:
             self._embed = self._embed or text_embedder()

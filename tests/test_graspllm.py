@@ -91,6 +91,20 @@ def test_constrained_decoding_always_valid(untrained, decode):
         untrained.decode_bins(tokens, s, "x", "panda", "beam")
 
 
+def test_the_llm_scores_given_grasps_and_its_own_one_pass_grasp_scores_highest(untrained):
+    """log_likelihood: the mean log-probability of each given grasp's bins under the one-pass head; the head's own
+    greedy grasp (every dimension its argmax bin) scores at least as high as any other, a far one lower."""
+    obs = obs_of("cube_6cm", "allegro", "Grasp the cube.")
+    agent = make_agent("graspllm", model=untrained, decode="parallel")
+    own = agent.act(obs)
+    others = [Grasp.from_vector("allegro", untrained.binner.decode("allegro", np.full(22, b))) for b in (0, untrained.cfg.n_bins // 2, untrained.cfg.n_bins - 1)]
+    ll = agent.log_likelihood(obs, [own] + others)
+    assert ll.shape == (4,) and np.isfinite(ll).all() and ll[0] >= ll[1:].max() and ll[0] <= 0
+    assert agent.log_likelihood(obs, [own])[0] == pytest.approx(ll[0], abs=1e-5)  # one batch, no cross-talk
+    with pytest.raises(ValueError, match="observed hand"):
+        agent.log_likelihood(obs, [Grasp.from_vector("panda", np.zeros(7))])
+
+
 def test_ar_decoder_with_cache_matches_full_forward(untrained):
     """The KV-cached greedy decoder picks, at each step, the argmax over bins of a full forward pass."""
     m = untrained

@@ -67,6 +67,67 @@ def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(mon
         Ranked({"allegro": None}, base=Fixed(props), n_candidates=0)
 
 
+def test_order_weight_keeps_the_base_order_unless_the_classifier_outweighs_it(monkeypatch):
+    obj, g = good_grasps()["allegro"]
+    obs = observe("allegro", obj)
+    props = [Grasp("allegro", g.position + np.array([0.0, 0.0, dz]), g.rotation, g.joints) for dz in (0.3, 0.0, 0.2)]
+    monkeypatch.setattr("agents.ranker.scores", lambda scorer, grasps, p, n: np.array([0.1, 0.9, 0.5]))
+    assert Ranked({"allegro": None}, base=Fixed(props), order_weight=0.5).act(obs) is props[1]  # 0.1 < 0.9 - 0.5
+    assert Ranked({"allegro": None}, base=Fixed(props), order_weight=1.0).act(obs) is props[0]  # 0.1 > 0.9 - 1.0
+    for bad in (-0.1, float("inf"), float("nan"), "1", True):
+        with pytest.raises(ValueError, match="order_weight"):
+            Ranked({"allegro": None}, base=Fixed(props), order_weight=bad)
+
+
+def labels_line(level, logit, success, on_part=None, iou=None):
+    n = len(logit)
+    return {"id": f"x{len(logit)}{level}{logit}", "hand": "allegro", "level": level, "logit": logit,
+            "success": success, "on_part": on_part or [None] * n, "finger_jaccard": iou or [None] * n,
+            "cd_cm": [1.0] * n, "pen_cm": [0.0] * n}
+
+
+def test_the_order_weight_chosen_is_the_best_held_that_keeps_the_intention(tmp_path):
+    from agents.tune_ranked import main as tune
+
+    # the classifier prefers the 2nd candidate everywhere: it holds, but misses the named part
+    recs = [labels_line("mid", [0.0, 1.0], [False, True], on_part=[True, False]),
+            labels_line("high", [0.0, 1.0], [False, True], iou=[1.0, 1.0]),
+            labels_line("low", [0.0, 2.0], [False, True])]
+    (tmp_path / "labels.0.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert tune(["--command", "choose", "--out", str(tmp_path)]) == 0
+    choice = json.loads((tmp_path / "choice.json").read_text())
+    tried = {r["weight"]: r["mean"] for r in choice["tried"]}
+    assert tried[0.0]["success"] == 1.0 and tried[0.0]["on_part"] == 0.0  # the classifier alone: held, off the part
+    assert choice["first_candidate"]["success"] == 0.0 and choice["first_candidate"]["on_part"] == 1.0
+    # w = 1 ties the mid and high requests (kept: the first), and the low one still moves: Suc. 1/3, part hit kept
+    assert choice["chosen"] == 1.0 and tried[1.0]["success"] == pytest.approx(1 / 3) and tried[1.0]["on_part"] == 1.0
+    assert (tmp_path / "choice.png").stat().st_size > 0
+    with pytest.raises(UsageError, match="no labels"):
+        tune(["--command", "choose", "--out", str(tmp_path / "empty")])
+
+
+@pytest.mark.slow
+def test_the_tuner_judges_every_candidate_as_the_evaluation_does_and_resumes(tmp_path, isolated_library):
+    from agents.tune_ranked import FIGURES, main as tune
+
+    args = ["--command", "label", "--dataset", str(FIXTURE), "--out", str(tmp_path), "--split", "train", "--limit", "1",
+            "--shard", "0/3"]
+    assert tune(args) == 0
+    recs = read_records(tmp_path / "labels.0.jsonl")
+    assert len(recs) == 1 and 1 <= len(recs[0]["logit"]) <= 8
+    assert all(len(recs[0][f]) == len(recs[0]["logit"]) for f in FIGURES)
+    assert all(isinstance(x, bool) for x in recs[0]["success"]) and all(c >= 0 for c in recs[0]["cd_cm"])
+    assert tune(args) == 0 and read_records(tmp_path / "labels.0.jsonl") == recs  # resumed: nothing judged twice
+    # its first candidate is the retrieval agent's grasp, and got the evaluation's verdict and figures
+    from agents.evaluate import main as evaluate
+
+    assert evaluate(["--agent", "retrieval", "--agent-arg", f"dataset={FIXTURE}", "--agent-arg", "leave_out_query=true",
+                     "--dataset", str(FIXTURE), "--split", "train", "--limit", "1", "--hands", recs[0]["hand"], "--out", str(tmp_path / "eval"),
+                     "--no-progress"]) == 0
+    ev = {r["id"]: r for r in read_records(tmp_path / "eval" / "records.jsonl")}[recs[0]["id"]]
+    assert [recs[0][f][0] for f in FIGURES] == [ev[f] for f in FIGURES]
+
+
 @pytest.mark.slow
 def test_trainer_labels_by_physics_resumes_fits_and_the_agent_loads(tmp_path, isolated_library):
     out = tmp_path / "ranker"

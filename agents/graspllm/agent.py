@@ -100,6 +100,15 @@ class GraspLLMAgent(Agent):
         self._n += 1
         return out
 
+    def log_likelihood(self, obs: dict, grasps: list[Grasp]) -> np.ndarray:
+        """The model's mean per-dimension log-probability of each of `grasps` for `obs` and its instruction
+        (`GraspLLM.log_likelihood`): the LLM scoring candidates it did not write."""
+        hand = self.check_hand(hand_of(obs))
+        if any(g.hand != hand for g in grasps):
+            raise ValueError(f"log_likelihood: every grasp must be for the observed hand {hand!r}")
+        return self.model.log_likelihood(obs["points"], obs.get("scale"), self.question(obs, hand), hand,
+                                         [g.to_vector() for g in grasps])
+
     def contact_regions(self, obs: dict) -> dict[str, np.ndarray]:
         """{finger: (k, 3) object-frame cloud points} of the point tokens the last `act` on `obs` touched."""
         return self.model.contact_regions(self.model.object_cloud(obs["points"], obs.get("scale")), self.last_contacts)

@@ -401,6 +401,22 @@ class GraspLLM(nn.Module):
         p = F.softmax(logits / temperature, -1)
         return torch.multinomial(p.reshape(-1, p.shape[-1]), 1, generator=generator).reshape(p.shape[:-1])
 
+    @torch.no_grad()
+    def log_likelihood(self, points, scale, question: str, hand: str, vectors) -> np.ndarray:
+        """Mean per-dimension log-probability of each grasp vector's bins under the one-pass head, having read the
+        cloud and the question: how much the model expects each of several given grasps (one forward pass for all,
+        the prompt being theirs in common). For a model without a retrieved context or contact tokens."""
+        if self.cfg.context_k or self.vocab.n_points or self.cfg.parallel_weight <= 0:
+            raise ValueError("log_likelihood: needs a model with the one-pass head (parallel_weight > 0), "
+                             "without a retrieved context or contact tokens")
+        hand = get_hand(hand).name
+        tokens, s = self.point_tokens(points, scale)
+        ids = torch.tensor([self.fmt.grasp_prompt(question, hand)])
+        h, _ = self.hidden(self.embed(ids, tokens, s.reshape(-1)[:1]))
+        logp = F.log_softmax(self.parallel_logits(h[:, -1], hand)[0], -1)  # (D, n_bins)
+        bins = torch.as_tensor(np.stack([self.binner.encode(hand, v) for v in vectors]), dtype=torch.long)  # (N, D)
+        return logp[torch.arange(logp.shape[0]), bins].mean(-1).numpy()
+
     def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
         return self.grasp_with_contacts(points, scale, question, hand, decode, **kw)[0]
 

@@ -1,0 +1,249 @@
+"""Choose the `ranked` agent's order_weight on val: what one place down the base's order costs in log-odds of holding.
+
+    python -m agents.tune_ranked --command label --dataset multigraspset_v2 --out outputs/tune_ranked [--shard 0/2]
+    python -m agents.tune_ranked --command llm --out outputs/tune_ranked [--shard 0/2]       # optional
+    python -m agents.tune_ranked --command choose --out outputs/tune_ranked
+
+Why: the hold classifier (agents/ranker.py) reads the observed cloud, never the instruction; retrieval's order
+does read it (its nearest transfers are nearest in shape and instruction). Ranked by holding alone, retrieval's
+transfers hold more often but touch the named part and fingers less often (docs/results.md, whole v2 test
+split). `ranked` with order_weight w scores candidate j (0 = the base's first) as log-odds(hold) - w * j, so w
+trades the two: w = 0 is the classifier alone, a large w the base's first candidate.
+
+One file, arguments at the top (CleanRL style).
+- `label`: every val sample (agents.samples, the evaluation's; `--limit` per hand seeded as agents.evaluate's;
+  `--split train` for a dataset without val, each sample's candidates from other objects),
+  the base's N_CANDIDATES candidates (retrieval indexing the train split), each judged by the evaluation's env
+  (`agents.evaluate.EnvJudge`, its observation and seed) and scored as the evaluation scores a grasp
+  (`agents.evaluate.score`: success, CD, part hit, finger IoU), with the ranker's log-odds of it. One line per sample
+  in OUT/labels.<shard>.jsonl; a stopped run started again skips the samples already there. The test split is never read.
+- `llm` (optional): the same candidates scored by a Multi-GraspLLM checkpoint (`--llm`): the mean per-dimension
+  log-probability its one-pass head gives each, having read the cloud and the instruction
+  (`GraspLLMAgent.log_likelihood`: the LLM choosing among candidates it did not write). OUT/llm.<shard>.jsonl.
+- `choose`: for each weight of WEIGHTS (and, where `llm` ran, each LLM_WEIGHTS u: + u * that log-probability), the candidate `ranked` would pick for every labelled sample and the
+  val figures of those picks (hand-equal means, as agents.report); kept: the weight of highest Suc. among those
+  whose part hit and finger IoU are at least the first candidate's (retrieval's own); none such: 0 is reported
+  and the rule said to fail. OUT/choice.json, and OUT/choice.png (each figure against the weight).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from agents.fitted import N_CANDIDATES
+from mg_env.cache import atomic_write_json
+from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
+
+# log-odds per place: 0 is the classifier alone; ~0.3 lets a 1.3x odds gain move one place; 4 keeps the first
+# candidate unless the classifier is nearly sure (e^4 ~ 55x the odds) that it fails and the next holds
+WEIGHTS = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 100.0)
+# log-probability per dimension, in nats: the one-pass head's candidates differ by ~0.1-0.5 nats where their log-odds
+# of holding differ by a few units, so u = 10 lets the LLM outvote the classifier on a near tie and 30 almost always
+LLM_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0)
+FIGURES = ("success", "on_part", "finger_jaccard", "cd_cm", "pen_cm")
+
+
+@dataclass
+class Args:
+    command: str = arg("", "label | llm | choose", required=True, choices=("label", "llm", "choose"))
+    dataset: str = arg("multigraspset_v2", "label: dataset folder or a shipped dataset's name (its val split)")
+    ranker: str = arg("agents/checkpoints/ranker_v4", "label: the ranker checkpoint whose log-odds are recorded")
+    llm: str = arg("agents/checkpoints/graspllm_cpu_mix_v1", "llm: the Multi-GraspLLM checkpoint that scores the candidates")
+    out: str = arg("outputs/tune_ranked", "labels and choice folder")
+    shard: str = arg("0/1", "label: i/n takes every n-th sample from the i-th")
+    split: str = arg("val", "label: the split whose samples are judged (train: each from other objects only, "
+                     "retrieval's leave_out_query)", choices=("val", "train"))
+    limit: int = arg(None, "label: at most this many val samples per hand, seeded (default all)", type=int_at_least(1))
+    seed: int = arg(0, "the evaluation's run seed (sample draw and per-sample seeds)", type=int_at_least(0))
+
+
+def shard_of(a: Args) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in a.shard.split("/"))
+        assert 0 <= i < n
+    except (ValueError, AssertionError):
+        raise UsageError(f"--shard must be i/n with 0 <= i < n, got {a.shard!r}") from None
+    return i, n
+
+
+def label(a: Args) -> None:
+    from tqdm import tqdm
+
+    from agents.evaluate import EnvJudge, append_record, read_records, score
+    from agents.fitted import candidates
+    from agents.ranker import load_scorers, scores
+    from agents.retrieval import RetrievalAgent
+    from agents.samples import load_samples, sample_seed, subset
+    from mg_env.datasets import resolve_dataset
+
+    i, n = shard_of(a)
+    out = make_folder(a.out)
+    path = out / f"labels.{i}.jsonl"
+    done = {r["id"] for r in read_records(path, repair=True)}
+    data = str(resolve_dataset(a.dataset))
+    samples = subset(load_samples(data, a.split), a.limit, a.seed)
+    todo = [s for s in samples[i::n] if s.id not in done]
+    base = RetrievalAgent(dataset=data, leave_out_query=a.split == "train")  # the train split: val objects never in it
+    scorers = load_scorers(a.ranker)
+    judges: dict[str, EnvJudge] = {}
+    for s in tqdm(todo, desc=f"judging every candidate (shard {a.shard})", unit="sample"):
+        if s.hand not in judges:
+            judges[s.hand] = EnvJudge(s.hand, sorted({t.object_id for t in samples if t.hand == s.hand}), None)
+        judge = judges[s.hand]
+        k = sample_seed(a.seed, s.id)
+        obs = judge.observe(s, k)
+        base.seed(k)
+        proposals = candidates(base, obs, N_CANDIDATES)
+        logits = scores(scorers[s.hand], proposals, obs["points"], obs["normals"])  # as `ranked` scores them
+        grasps = [g.validated()[0] for g in proposals]  # as the evaluation judges them
+        recs = [score(s, g, info) for g, info in zip(grasps, judge.judge(s.object_id, grasps))]
+        append_record(path, {"id": s.id, "hand": s.hand, "level": s.level, "logit": [float(x) for x in logits],
+                             **{f: [r[f] for r in recs] for f in FIGURES}})
+    for j in judges.values():
+        j.close()
+
+
+def llm(a: Args) -> None:
+    from tqdm import tqdm
+
+    from agents.base import make_agent
+    from agents.evaluate import EnvJudge, append_record, read_records
+    from agents.fitted import candidates
+    from agents.retrieval import RetrievalAgent
+    from agents.samples import load_samples, sample_seed, subset
+    from mg_env.datasets import resolve_dataset
+
+    i, n = shard_of(a)
+    out = Path(a.out)
+    labelled = {r["id"]: r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)}
+    path = out / f"llm.{i}.jsonl"
+    done = {r["id"] for r in read_records(path, repair=True)}
+    data = str(resolve_dataset(a.dataset))
+    samples = [s for s in subset(load_samples(data, a.split), a.limit, a.seed) if s.id in labelled]
+    todo = [s for s in samples[i::n] if s.id not in done]
+    base = RetrievalAgent(dataset=data, leave_out_query=a.split == "train")
+    model = make_agent("graspllm", checkpoint=a.llm)
+    judges: dict[str, EnvJudge] = {}  # for their observations only
+    for s in tqdm(todo, desc=f"the LLM scoring every candidate (shard {a.shard})", unit="sample"):
+        if s.hand not in judges:
+            judges[s.hand] = EnvJudge(s.hand, sorted({t.object_id for t in samples if t.hand == s.hand}), None)
+        k = sample_seed(a.seed, s.id)
+        obs = judges[s.hand].observe(s, k)
+        base.seed(k)
+        proposals = candidates(base, obs, N_CANDIDATES)
+        if len(proposals) != len(labelled[s.id]["logit"]):
+            raise RuntimeError(f"{s.id}: {len(proposals)} candidates, labelled with {len(labelled[s.id]['logit'])}: "
+                               "the index changed since `label`; label again into a new --out")
+        append_record(path, {"id": s.id, "llm": [float(x) for x in model.log_likelihood(obs, proposals)]})
+    for j in judges.values():
+        j.close()
+
+
+def picks(r: dict, weight: float, u: float = 0.0) -> int:
+    """The candidate `ranked` returns for labelled sample r with this order_weight (inf: the base's first), its
+    log-odds plus u times the LLM's log-probability where u > 0."""
+    from agents.ranker import pick
+
+    if weight == float("inf"):
+        return 0
+    return pick(np.asarray(r["logit"]) + (u * np.asarray(r["llm"]) if u else 0.0), weight)
+
+
+def figures(records: list[dict], weight: float, u: float = 0.0) -> dict:
+    """Val figures of the picks under (weight, u): per hand and the hand-equal mean (None where a hand has no value)."""
+    per_hand: dict[str, dict] = {}
+    for hand in sorted({r["hand"] for r in records}):
+        mine = [r for r in records if r["hand"] == hand]
+        chosen = [{f: r[f][picks(r, weight, u)] for f in FIGURES} for r in mine]
+        per_hand[hand] = {f: (float(np.mean(v)) if (v := [c[f] for c in chosen if c[f] is not None]) else None)
+                          for f in FIGURES}
+        per_hand[hand]["n"] = len(mine)
+    mean = {f: float(np.mean([h[f] for h in per_hand.values() if h[f] is not None])) for f in FIGURES}
+    return {"weight": weight, "llm_weight": u, "mean": mean, "per_hand": per_hand}
+
+
+def keeps_intention(row: dict, first: dict) -> bool:
+    return row["mean"]["on_part"] >= first["on_part"] and row["mean"]["finger_jaccard"] >= first["finger_jaccard"]
+
+
+def best_of(rows: list[dict], first: dict) -> dict | None:
+    """The rule: highest val Suc. among the rows that keep the first candidate's part hit and finger IoU
+    (ties: the smaller weights)."""
+    ok = [r for r in rows if keeps_intention(r, first)]
+    return max(ok, key=lambda r: (r["mean"]["success"], -r["weight"], -r["llm_weight"])) if ok else None
+
+
+def choose(a: Args) -> None:
+    from agents.evaluate import read_records
+
+    out = Path(a.out)
+    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
+    if not records:
+        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.tune_ranked --command label` first")
+    scored = {r["id"]: r["llm"] for p in sorted(out.glob("llm.*.jsonl")) for r in read_records(p)}
+    if scored:
+        missing = [r["id"] for r in records if r["id"] not in scored]
+        if missing:
+            raise UsageError(f"{out}: {len(missing)} labelled samples have no LLM scores (e.g. {missing[0]}); "
+                             "run `python -m agents.tune_ranked --command llm` to the end")
+        records = [{**r, "llm": scored[r["id"]]} for r in records]
+    first = figures(records, float("inf"))["mean"]  # weight inf: always the base's first candidate
+    rows = [figures(records, w) for w in WEIGHTS]
+    grid = [figures(records, w, u) for w in WEIGHTS for u in LLM_WEIGHTS[1:]] if scored else []
+    best, best_all = best_of(rows, first), best_of(rows + grid, first)
+    atomic_write_json(out / "choice.json", {
+        "args": asdict(a), "samples": len(records), "weights": list(WEIGHTS),
+        "llm_weights": list(LLM_WEIGHTS) if scored else None, "first_candidate": first, "tried": rows + grid,
+        "rule": "highest val Suc. among the weights whose part hit and finger IoU are >= the first candidate's",
+        "chosen": None if best is None else best["weight"],
+        "chosen_with_llm": None if best_all is None or not scored else
+        {"order_weight": best_all["weight"], "llm_weight": best_all["llm_weight"], "mean": best_all["mean"]}})
+    plot(rows, first, out / "choice.png")
+    for r in rows + [g for g in grid if keeps_intention(g, first)]:
+        m = r["mean"]
+        print(f"w={r['weight']:<6} u={r['llm_weight']:<5} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  "
+              f"IoU {m['finger_jaccard']:.3f}  CD {m['cd_cm']:.2f}  Pen-d {m['pen_cm']:.3f}")
+    print(f"first candidate: Suc {first['success']:.3f}  part hit {first['on_part']:.3f}  IoU {first['finger_jaccard']:.3f}  "
+          f"CD {first['cd_cm']:.2f}")
+    print(f"chosen order_weight: {None if best is None else best['weight']} ({len(records)} val samples); {out / 'choice.json'}")
+    if scored:
+        print("with the LLM's log-probability: " + ("no weight keeps the intention" if best_all is None else
+              f"order_weight {best_all['weight']}, llm_weight {best_all['llm_weight']} (Suc. {best_all['mean']['success']:.3f})"))
+
+
+def plot(rows: list[dict], first: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(len(rows))
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
+    for ax, (f, title) in zip(axes, (("success", "Suc."), ("on_part", "part hit (mid)"),
+                                      ("finger_jaccard", "finger IoU (high)"), ("cd_cm", "CD (cm)"))):
+        ax.plot(x, [r["mean"][f] for r in rows], "o-", label="ranked")
+        ax.axhline(first[f], color="grey", ls="--", label="first candidate (retrieval)")
+        ax.set_xticks(x, [f"{r['weight']:g}" for r in rows], rotation=60, fontsize=7)
+        ax.set_title(title)
+        ax.set_xlabel("order_weight (log-odds per place)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("ranked on val: the hold classifier against the base's order (hand-equal means)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    a = Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
+    torch.set_num_threads(1)
+    {"label": label, "choose": choose}[a.command](a)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run(main))
