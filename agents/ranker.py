@@ -18,7 +18,8 @@ plus excess penetration), so that the classifier starts from what that ranking k
 log-odds of holding; the candidate of highest score is returned (the base's order breaks ties). With
 `order_weight` w > 0 the j-th of the base's candidates (0 = its first) is scored log-odds - w * j: the classifier
 does not read the instruction, the base's order does (retrieval's nearest transfers are nearest in shape and
-instruction), and w says how much of that order the ranking keeps (chosen on val by `agents.tune_ranked`).
+instruction), and w says how much of that order the ranking keeps (ORDER_WEIGHT, chosen on val by
+`agents.tune_ranked`; w = 0 is the ranking of the rows measured before it).
 """
 from __future__ import annotations
 
@@ -41,6 +42,10 @@ CLIP_CM = 3.0  # cm: a link farther than 3 cm from the cloud is off the object; 
 TOUCH_CM = 0.5  # cm: a surface point this near the cloud counts as touching (the observed cloud's spacing
 #                 is a few mm, and the env counts contact at 1 mm of the real surface)
 COST_CAP = 20.0  # the hand-made cost (cm-like) beyond which a grasp is simply bad: 2 cm of excess penetration
+ORDER_WEIGHT = 0.5  # log-odds one place down the base's order costs (`ranked`'s default), chosen on v2's val split
+#                    by `agents.tune_ranked` for ranker_v4 over retrieval's 8 transfers: against the classifier alone
+#                    (0) Suc. 0.889 -> 0.909, part hit 0.807 -> 0.870, finger IoU 0.724 -> 0.673, CD 4.56 -> 4.36 cm
+#                    (1,727 samples; retrieval's first: 0.793 / 0.845 / 0.656 / 4.46); another ranker: choose again
 HIDDEN = 64  # MLP width: the features are ~50-80 numbers per hand and the labels a few thousand per hand
 
 
@@ -118,14 +123,14 @@ def pick(log_odds: np.ndarray, order_weight: float = 0.0) -> int:
 class Ranked(Agent):
     """A base agent's candidates, the one the learned hold classifier scores highest. Options: base
     (agent name, "retrieval"), base_args (its options, a dict), base_checkpoint (its folder), n_candidates
-    (8: proposals per grasp, as the `fitted` wrapper's), order_weight (0.0, >= 0: log-odds of holding that one
-    place down the base's order costs; 0 = the classifier alone, module docstring); the checkpoint is the
+    (8: proposals per grasp, as the `fitted` wrapper's), order_weight (ORDER_WEIGHT, >= 0: log-odds of holding
+    that one place down the base's order costs; 0 = the classifier alone, module docstring); the checkpoint is the
     ranker's folder (agents.train_ranker's output, default `agents/checkpoints/ranker_v4`)."""
 
     checkpoint_only = True
 
     def __init__(self, model: dict[str, HoldScorer], base: Agent | str = "retrieval", base_args: dict | None = None,
-                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, order_weight: float = 0.0):
+                 base_checkpoint: str | None = None, n_candidates: int = N_CANDIDATES, order_weight: float = ORDER_WEIGHT):
         if isinstance(order_weight, bool) or not isinstance(order_weight, (int, float)) or not 0 <= order_weight < float("inf"):
             raise ValueError(f"ranked agent: order_weight must be a finite number >= 0, got {order_weight!r}")
         self.order_weight = float(order_weight)

@@ -85,12 +85,7 @@ class RetrievalAgent(Agent):
                 f" of an object other than the observed {obs.get('object')!r} (leave_out_query)"
                 if self.config["leave_out_query"] else ""))
         d_shape = np.linalg.norm(ix["descriptor"][mine] - shape_descriptor(obs["points"]), axis=1) / float(ix["shape_norm"])
-        if self.config["text_weight"] > 0:
-            self._embed = self._embed or text_embedder()
-            q = self._embed.embed([str(obs.get("instruction", ""))])[0]
-            d_text = 1.0 - ix["text"][mine] @ q
-        else:
-            d_text = np.zeros(len(mine))
+        d_text = self.text_distance(obs, mine) if self.config["text_weight"] > 0 else np.zeros(len(mine))
         d = self.config["shape_weight"] * d_shape + self.config["text_weight"] * d_text
         out, seen = [], set()
         for j in mine[np.argsort(d, kind="stable")]:  # stable: equals keep index (sample id) order
@@ -100,6 +95,12 @@ class RetrievalAgent(Agent):
                 if len(out) == k:
                     break
         return out
+
+    def text_distance(self, obs: dict, rows) -> np.ndarray:
+        """1 - cos between the embeddings of the obs' instruction and of index rows' (0: the same words)."""
+        self._embed = self._embed or text_embedder()
+        q = self._embed.embed([str(obs.get("instruction", ""))])[0]
+        return 1.0 - self.index["text"][np.asarray(rows, np.int64)] @ q
 
     def nearest(self, obs: dict) -> int:
         return self.neighbours(obs, 1)[0]

@@ -19,8 +19,10 @@ One file, arguments at the top (CleanRL style).
   in OUT/labels.<shard>.jsonl; a stopped run started again skips the samples already there. The test split is never read.
 - `llm` (optional): the same candidates scored by a Multi-GraspLLM checkpoint (`--llm`): the mean per-dimension
   log-probability its one-pass head gives each, having read the cloud and the instruction
-  (`GraspLLMAgent.log_likelihood`: the LLM choosing among candidates it did not write). OUT/llm.<shard>.jsonl.
-- `choose`: for each weight of WEIGHTS (and, where `llm` ran, each LLM_WEIGHTS u: + u * that log-probability), the candidate `ranked` would pick for every labelled sample and the
+  (`GraspLLMAgent.log_likelihood`: the LLM choosing among candidates it did not write), and retrieval's text
+  distance of each (its source request's instruction to this one's). OUT/llm.<shard>.jsonl.
+- `choose`: for each weight of WEIGHTS (and, where `llm` ran, each LLM_WEIGHTS u: + u * that log-probability, and
+  each TEXT_WEIGHTS t: - t * the text distance), the candidate `ranked` would pick for every labelled sample and the
   val figures of those picks (hand-equal means, as agents.report); kept: the weight of highest Suc. among those
   whose part hit and finger IoU are at least the first candidate's (retrieval's own); none such: 0 is reported
   and the rule said to fail. OUT/choice.json, and OUT/choice.png (each figure against the weight).
@@ -43,6 +45,9 @@ WEIGHTS = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 100.0)
 # log-probability per dimension, in nats: the one-pass head's candidates differ by ~0.1-0.5 nats where their log-odds
 # of holding differ by a few units, so u = 10 lets the LLM outvote the classifier on a near tie and 30 almost always
 LLM_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0)
+# log-odds per unit of retrieval's text distance (1 - cos of the instructions' embeddings): requests of one template
+# naming another part or other fingers lie ~0.05-0.3 apart, so t = 10 moves a candidate by ~0.5-3 log-odds
+TEXT_WEIGHTS = (0.0, 3.0, 10.0, 30.0, 100.0)
 FIGURES = ("success", "on_part", "finger_jaccard", "cd_cm", "pen_cm")
 
 
@@ -133,36 +138,43 @@ def llm(a: Args) -> None:
         k = sample_seed(a.seed, s.id)
         obs = judges[s.hand].observe(s, k)
         base.seed(k)
-        proposals = candidates(base, obs, N_CANDIDATES)
+        rows = base.neighbours(obs, N_CANDIDATES)
+        proposals = candidates(base, obs, N_CANDIDATES)  # the transfers of those rows
         if len(proposals) != len(labelled[s.id]["logit"]):
             raise RuntimeError(f"{s.id}: {len(proposals)} candidates, labelled with {len(labelled[s.id]['logit'])}: "
                                "the index changed since `label`; label again into a new --out")
-        append_record(path, {"id": s.id, "llm": [float(x) for x in model.log_likelihood(obs, proposals)]})
+        append_record(path, {"id": s.id, "llm": [float(x) for x in model.log_likelihood(obs, proposals)],
+                             "d_text": [float(x) for x in base.text_distance(obs, rows)]})
     for j in judges.values():
         j.close()
 
 
-def picks(r: dict, weight: float, u: float = 0.0) -> int:
+def picks(r: dict, weight: float, u: float = 0.0, t: float = 0.0) -> int:
     """The candidate `ranked` returns for labelled sample r with this order_weight (inf: the base's first), its
-    log-odds plus u times the LLM's log-probability where u > 0."""
+    log-odds plus u times the LLM's log-probability and minus t times the text distance where they are > 0."""
     from agents.ranker import pick
 
     if weight == float("inf"):
         return 0
-    return pick(np.asarray(r["logit"]) + (u * np.asarray(r["llm"]) if u else 0.0), weight)
+    s = np.asarray(r["logit"], np.float64)
+    if u:
+        s = s + u * np.asarray(r["llm"])
+    if t:
+        s = s - t * np.asarray(r["d_text"])
+    return pick(s, weight)
 
 
-def figures(records: list[dict], weight: float, u: float = 0.0) -> dict:
-    """Val figures of the picks under (weight, u): per hand and the hand-equal mean (None where a hand has no value)."""
+def figures(records: list[dict], weight: float, u: float = 0.0, t: float = 0.0) -> dict:
+    """Val figures of the picks under (weight, u, t): per hand and the hand-equal mean (None where a hand has none)."""
     per_hand: dict[str, dict] = {}
     for hand in sorted({r["hand"] for r in records}):
         mine = [r for r in records if r["hand"] == hand]
-        chosen = [{f: r[f][picks(r, weight, u)] for f in FIGURES} for r in mine]
+        chosen = [{f: r[f][picks(r, weight, u, t)] for f in FIGURES} for r in mine]
         per_hand[hand] = {f: (float(np.mean(v)) if (v := [c[f] for c in chosen if c[f] is not None]) else None)
                           for f in FIGURES}
         per_hand[hand]["n"] = len(mine)
     mean = {f: float(np.mean([h[f] for h in per_hand.values() if h[f] is not None])) for f in FIGURES}
-    return {"weight": weight, "llm_weight": u, "mean": mean, "per_hand": per_hand}
+    return {"weight": weight, "llm_weight": u, "text_weight": t, "mean": mean, "per_hand": per_hand}
 
 
 def keeps_intention(row: dict, first: dict) -> bool:
@@ -173,7 +185,7 @@ def best_of(rows: list[dict], first: dict) -> dict | None:
     """The rule: highest val Suc. among the rows that keep the first candidate's part hit and finger IoU
     (ties: the smaller weights)."""
     ok = [r for r in rows if keeps_intention(r, first)]
-    return max(ok, key=lambda r: (r["mean"]["success"], -r["weight"], -r["llm_weight"])) if ok else None
+    return max(ok, key=lambda r: (r["mean"]["success"], -r["weight"], -r["llm_weight"], -r["text_weight"])) if ok else None
 
 
 def choose(a: Args) -> None:
@@ -183,35 +195,41 @@ def choose(a: Args) -> None:
     records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
     if not records:
         raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.tune_ranked --command label` first")
-    scored = {r["id"]: r["llm"] for p in sorted(out.glob("llm.*.jsonl")) for r in read_records(p)}
+    scored = {r["id"]: r for p in sorted(out.glob("llm.*.jsonl")) for r in read_records(p)}
     if scored:
         missing = [r["id"] for r in records if r["id"] not in scored]
         if missing:
             raise UsageError(f"{out}: {len(missing)} labelled samples have no LLM scores (e.g. {missing[0]}); "
                              "run `python -m agents.tune_ranked --command llm` to the end")
-        records = [{**r, "llm": scored[r["id"]]} for r in records]
+        records = [{**r, "llm": scored[r["id"]]["llm"], "d_text": scored[r["id"]]["d_text"]} for r in records]
     first = figures(records, float("inf"))["mean"]  # weight inf: always the base's first candidate
     rows = [figures(records, w) for w in WEIGHTS]
-    grid = [figures(records, w, u) for w in WEIGHTS for u in LLM_WEIGHTS[1:]] if scored else []
+    grid = [figures(records, w, u, t) for w in WEIGHTS for u in LLM_WEIGHTS for t in TEXT_WEIGHTS if u or t] if scored else []
     best, best_all = best_of(rows, first), best_of(rows + grid, first)
+    no_llm = best_of(rows + [g for g in grid if not g["llm_weight"]], first)
     atomic_write_json(out / "choice.json", {
         "args": asdict(a), "samples": len(records), "weights": list(WEIGHTS),
-        "llm_weights": list(LLM_WEIGHTS) if scored else None, "first_candidate": first, "tried": rows + grid,
+        "llm_weights": list(LLM_WEIGHTS) if scored else None, "text_weights": list(TEXT_WEIGHTS) if scored else None,
+        "first_candidate": first, "tried": rows + grid,
         "rule": "highest val Suc. among the weights whose part hit and finger IoU are >= the first candidate's",
         "chosen": None if best is None else best["weight"],
-        "chosen_with_llm": None if best_all is None or not scored else
-        {"order_weight": best_all["weight"], "llm_weight": best_all["llm_weight"], "mean": best_all["mean"]}})
+        "chosen_with_scores": None if best_all is None or not scored else
+        {k: best_all[k] for k in ("weight", "llm_weight", "text_weight", "mean")},
+        "chosen_without_llm": None if no_llm is None or not scored else
+        {k: no_llm[k] for k in ("weight", "llm_weight", "text_weight", "mean")}})
     plot(rows, first, out / "choice.png")
-    for r in rows + [g for g in grid if keeps_intention(g, first)]:
+    for r in rows + sorted((g for g in grid if keeps_intention(g, first)), key=lambda g: -g["mean"]["success"])[:10]:
         m = r["mean"]
-        print(f"w={r['weight']:<6} u={r['llm_weight']:<5} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  "
+        print(f"w={r['weight']:<6} u={r['llm_weight']:<5} t={r['text_weight']:<5} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  "
               f"IoU {m['finger_jaccard']:.3f}  CD {m['cd_cm']:.2f}  Pen-d {m['pen_cm']:.3f}")
     print(f"first candidate: Suc {first['success']:.3f}  part hit {first['on_part']:.3f}  IoU {first['finger_jaccard']:.3f}  "
           f"CD {first['cd_cm']:.2f}")
     print(f"chosen order_weight: {None if best is None else best['weight']} ({len(records)} val samples); {out / 'choice.json'}")
-    if scored:
-        print("with the LLM's log-probability: " + ("no weight keeps the intention" if best_all is None else
-              f"order_weight {best_all['weight']}, llm_weight {best_all['llm_weight']} (Suc. {best_all['mean']['success']:.3f})"))
+    for what, b in (("with the LLM's log-probability and the text distance", best_all), ("without the LLM", no_llm)):
+        if scored:
+            print(f"{what}: " + ("no weight keeps the intention" if b is None else
+                  f"order_weight {b['weight']}, llm_weight {b['llm_weight']}, text_weight {b['text_weight']} "
+                  f"(Suc. {b['mean']['success']:.3f}, part hit {b['mean']['on_part']:.3f}, IoU {b['mean']['finger_jaccard']:.3f})"))
 
 
 def plot(rows: list[dict], first: dict, path: Path) -> None:
@@ -241,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
 
     a = Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
     torch.set_num_threads(1)
-    {"label": label, "choose": choose}[a.command](a)
+    {"label": label, "llm": llm, "choose": choose}[a.command](a)
     return 0
 
 

@@ -57,7 +57,7 @@ def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(mon
     obj, g = good_grasps()["allegro"]
     obs = observe("allegro", obj)
     props = [Grasp("allegro", g.position + np.array([0.0, 0.0, dz]), g.rotation, g.joints) for dz in (0.3, 0.0, 0.2)]
-    agent = Ranked({"allegro": None}, base=Fixed(props))
+    agent = Ranked({"allegro": None}, base=Fixed(props), order_weight=0.0)
     monkeypatch.setattr("agents.ranker.scores", lambda scorer, grasps, p, n: np.array([0.1, 0.9, 0.5]))
     assert agent.act(obs) is props[1]
     monkeypatch.setattr("agents.ranker.scores", lambda scorer, grasps, p, n: np.array([0.7, 0.7, 0.2]))
