@@ -37,6 +37,7 @@ import numpy as np
 
 from agents.fitted import N_CANDIDATES
 from mg_env.cache import atomic_write_json
+from agents.train_ranker import shard_of
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
 # log-odds per place: 0 is the classifier alone; ~0.3 lets a 1.3x odds gain move one place; 4 keeps the first
@@ -65,79 +66,62 @@ class Args:
     seed: int = arg(0, "the evaluation's run seed (sample draw and per-sample seeds)", type=int_at_least(0))
 
 
-def shard_of(a: Args) -> tuple[int, int]:
-    try:
-        i, n = (int(x) for x in a.shard.split("/"))
-        assert 0 <= i < n
-    except (ValueError, AssertionError):
-        raise UsageError(f"--shard must be i/n with 0 <= i < n, got {a.shard!r}") from None
-    return i, n
-
-
-def label(a: Args) -> None:
+def each_sample(a: Args, path: Path, keep=None, desc: str = ""):
+    """(sample, its judge, its observation, the retrieval base seeded for it) for every sample of this shard not yet
+    in `path` (and in `keep`, where given), observed and seeded as agents.evaluate does."""
     from tqdm import tqdm
 
-    from agents.evaluate import EnvJudge, append_record, read_records, score
-    from agents.fitted import candidates
-    from agents.ranker import load_scorers, scores
+    from agents.evaluate import EnvJudge, read_records
     from agents.retrieval import RetrievalAgent
     from agents.samples import load_samples, sample_seed, subset
     from mg_env.datasets import resolve_dataset
 
     i, n = shard_of(a)
-    out = make_folder(a.out)
-    path = out / f"labels.{i}.jsonl"
     done = {r["id"] for r in read_records(path, repair=True)}
     data = str(resolve_dataset(a.dataset))
-    samples = subset(load_samples(data, a.split), a.limit, a.seed)
+    samples = [s for s in subset(load_samples(data, a.split), a.limit, a.seed) if keep is None or s.id in keep]
     todo = [s for s in samples[i::n] if s.id not in done]
     base = RetrievalAgent(dataset=data, leave_out_query=a.split == "train")  # the train split: val objects never in it
-    scorers = load_scorers(a.ranker)
     judges: dict[str, EnvJudge] = {}
-    for s in tqdm(todo, desc=f"judging every candidate (shard {a.shard})", unit="sample"):
-        if s.hand not in judges:
-            judges[s.hand] = EnvJudge(s.hand, sorted({t.object_id for t in samples if t.hand == s.hand}), None)
-        judge = judges[s.hand]
-        k = sample_seed(a.seed, s.id)
-        obs = judge.observe(s, k)
-        base.seed(k)
+    try:
+        for s in tqdm(todo, desc=f"{desc} (shard {a.shard})", unit="sample"):
+            if s.hand not in judges:
+                judges[s.hand] = EnvJudge(s.hand, sorted({t.object_id for t in samples if t.hand == s.hand}), None)
+            k = sample_seed(a.seed, s.id)
+            obs = judges[s.hand].observe(s, k)
+            base.seed(k)
+            yield s, judges[s.hand], obs, base
+    finally:
+        for j in judges.values():
+            j.close()
+
+
+def label(a: Args) -> None:
+    from agents.evaluate import append_record, score
+    from agents.fitted import candidates
+    from agents.ranker import load_scorers, scores
+
+    path = make_folder(a.out) / f"labels.{shard_of(a)[0]}.jsonl"
+    scorers = load_scorers(a.ranker)
+    for s, judge, obs, base in each_sample(a, path, desc="judging every candidate"):
         proposals = candidates(base, obs, N_CANDIDATES)
         logits = scores(scorers[s.hand], proposals, obs["points"], obs["normals"])  # as `ranked` scores them
         grasps = [g.validated()[0] for g in proposals]  # as the evaluation judges them
         recs = [score(s, g, info) for g, info in zip(grasps, judge.judge(s.object_id, grasps))]
         append_record(path, {"id": s.id, "hand": s.hand, "level": s.level, "logit": [float(x) for x in logits],
                              **{f: [r[f] for r in recs] for f in FIGURES}})
-    for j in judges.values():
-        j.close()
 
 
 def llm(a: Args) -> None:
-    from tqdm import tqdm
-
     from agents.base import make_agent
-    from agents.evaluate import EnvJudge, append_record, read_records
+    from agents.evaluate import append_record, read_records
     from agents.fitted import candidates
-    from agents.retrieval import RetrievalAgent
-    from agents.samples import load_samples, sample_seed, subset
-    from mg_env.datasets import resolve_dataset
 
-    i, n = shard_of(a)
     out = Path(a.out)
     labelled = {r["id"]: r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)}
-    path = out / f"llm.{i}.jsonl"
-    done = {r["id"] for r in read_records(path, repair=True)}
-    data = str(resolve_dataset(a.dataset))
-    samples = [s for s in subset(load_samples(data, a.split), a.limit, a.seed) if s.id in labelled]
-    todo = [s for s in samples[i::n] if s.id not in done]
-    base = RetrievalAgent(dataset=data, leave_out_query=a.split == "train")
+    path = out / f"llm.{shard_of(a)[0]}.jsonl"
     model = make_agent("graspllm", checkpoint=a.llm)
-    judges: dict[str, EnvJudge] = {}  # for their observations only
-    for s in tqdm(todo, desc=f"the LLM scoring every candidate (shard {a.shard})", unit="sample"):
-        if s.hand not in judges:
-            judges[s.hand] = EnvJudge(s.hand, sorted({t.object_id for t in samples if t.hand == s.hand}), None)
-        k = sample_seed(a.seed, s.id)
-        obs = judges[s.hand].observe(s, k)
-        base.seed(k)
+    for s, _, obs, base in each_sample(a, path, labelled, desc="the LLM scoring every candidate"):
         rows = base.neighbours(obs, N_CANDIDATES)
         proposals = candidates(base, obs, N_CANDIDATES)  # the transfers of those rows
         if len(proposals) != len(labelled[s.id]["logit"]):
@@ -145,8 +129,6 @@ def llm(a: Args) -> None:
                                "the index changed since `label`; label again into a new --out")
         append_record(path, {"id": s.id, "llm": [float(x) for x in model.log_likelihood(obs, proposals)],
                              "d_text": [float(x) for x in base.text_distance(obs, rows)]})
-    for j in judges.values():
-        j.close()
 
 
 def picks(r: dict, weight: float, u: float = 0.0, t: float = 0.0) -> int:

@@ -118,6 +118,13 @@ def test_the_tuner_judges_every_candidate_as_the_evaluation_does_and_resumes(tmp
     assert all(len(recs[0][f]) == len(recs[0]["logit"]) for f in FIGURES)
     assert all(isinstance(x, bool) for x in recs[0]["success"]) and all(c >= 0 for c in recs[0]["cd_cm"])
     assert tune(args) == 0 and read_records(tmp_path / "labels.0.jsonl") == recs  # resumed: nothing judged twice
+    # the LLM scores the same candidates (a log-probability each, <= 0), with retrieval's text distance of each
+    assert tune(["--command", "llm"] + args[2:]) == 0
+    (scored,) = read_records(tmp_path / "llm.0.jsonl")
+    assert scored["id"] == recs[0]["id"] and len(scored["llm"]) == len(scored["d_text"]) == len(recs[0]["logit"])
+    assert all(x <= 0 for x in scored["llm"]) and all(-1e-6 <= d <= 2 for d in scored["d_text"])
+    assert tune(["--command", "choose", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "choice.json").read_text())["llm_weights"]
     # its first candidate is the retrieval agent's grasp, and got the evaluation's verdict and figures
     from agents.evaluate import main as evaluate
 
