@@ -24,8 +24,8 @@ One file, arguments at the top (CleanRL style).
 - `choose`: for each weight of WEIGHTS (and, where `llm` ran, each LLM_WEIGHTS u: + u * that log-probability, and
   each TEXT_WEIGHTS t: - t * the text distance), the candidate `ranked` would pick for every labelled sample and the
   val figures of those picks (hand-equal means, as agents.report); kept: the weight of highest Suc. among those
-  whose part hit and finger IoU are at least the first candidate's (retrieval's own); none such: 0 is reported
-  and the rule said to fail. OUT/choice.json, and OUT/choice.png (each figure against the weight).
+  whose part hit and finger IoU are at least the first candidate's (retrieval's own); where none does, `chosen`
+  is null. OUT/choice.json, and OUT/choice.png (each figure against the weight).
 """
 from __future__ import annotations
 
@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.fitted import N_CANDIDATES
-from mg_env.cache import atomic_write_json
 from agents.train_ranker import shard_of
+from mg_env.cache import atomic_write_json
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
 # log-odds per place: 0 is the classifier alone; ~0.3 lets a 1.3x odds gain move one place; 4 keeps the first
