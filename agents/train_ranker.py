@@ -119,13 +119,18 @@ def label(a: Args) -> None:
         e.close()
 
 
-def read_labels(out: Path) -> list[dict]:
-    """Every shard's labelled requests in OUT (what `label` wrote); a clear error where there are none."""
+def read_shards(out: Path, stem: str) -> list[dict]:
+    """The records of every shard's OUT/<stem>.<shard>.jsonl, in shard order."""
     from agents.evaluate import read_records
 
-    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
+    return [r for p in sorted(out.glob(f"{stem}.*.jsonl")) for r in read_records(p)]
+
+
+def read_labels(out: Path, command: str = "python -m agents.train_ranker --command label") -> list[dict]:
+    """Every shard's labelled requests in OUT (what `command` wrote); a clear error where there are none."""
+    records = read_shards(out, "labels")
     if not records:
-        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.train_ranker --command label` first")
+        raise UsageError(f"{out}: no labels.*.jsonl; run `{command}` first")
     return records
 
 
@@ -159,11 +164,9 @@ def margin(a: Args) -> None:
 
 def with_target(records: list[dict], out: Path, target: str) -> list[dict]:
     """The records with `held` as the fit's target: as labelled, or (margin) held in the perturbed trials too."""
-    from agents.evaluate import read_records
-
     if target == "held":
         return records
-    margins = {r["id"]: r["margin"] for p in sorted(out.glob("margins.*.jsonl")) for r in read_records(p)}
+    margins = {r["id"]: r["margin"] for r in read_shards(out, "margins")}
     missing = [r["id"] for r in records if r["id"] not in margins]
     if missing:
         raise UsageError(f"{out}: {len(missing)} labelled requests have no margins (e.g. {missing[0]}); "

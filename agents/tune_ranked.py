@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.fitted import N_CANDIDATES
-from agents.train_ranker import shard_of
+from agents.train_ranker import read_labels, read_shards, shard_of
 from mg_env.cache import atomic_write_json
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
@@ -50,6 +50,7 @@ LLM_WEIGHTS = (0.0, 1.0, 3.0, 10.0, 30.0)
 # naming another part or other fingers lie ~0.05-0.3 apart, so t = 10 moves a candidate by ~0.5-3 log-odds
 TEXT_WEIGHTS = (0.0, 3.0, 10.0, 30.0, 100.0)
 FIGURES = ("success", "on_part", "finger_jaccard", "cd_cm", "pen_cm")
+LABEL = "python -m agents.tune_ranked --command label"  # what writes OUT/labels.<shard>.jsonl
 
 
 @dataclass
@@ -114,16 +115,15 @@ def label(a: Args) -> None:
 
 def llm(a: Args) -> None:
     from agents.base import make_agent
-    from agents.evaluate import append_record, read_records
-    from agents.fitted import candidates
+    from agents.evaluate import append_record
 
     out = Path(a.out)
-    labelled = {r["id"]: r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)}
+    labelled = {r["id"]: r for r in read_labels(out, LABEL)}
     path = out / f"llm.{shard_of(a)[0]}.jsonl"
     model = make_agent("graspllm", checkpoint=a.llm)
     for s, _, obs, base in each_sample(a, path, labelled, desc="the LLM scoring every candidate"):
         rows = base.neighbours(obs, N_CANDIDATES)
-        proposals = candidates(base, obs, N_CANDIDATES)  # the transfers of those rows
+        proposals = [base.transfer(i, obs) for i in rows]  # `candidates` of a retrieval base, as labelled
         if len(proposals) != len(labelled[s.id]["logit"]):
             raise RuntimeError(f"{s.id}: {len(proposals)} candidates, labelled with {len(labelled[s.id]['logit'])}: "
                                "the index changed since `label`; label again into a new --out")
@@ -171,13 +171,9 @@ def best_of(rows: list[dict], first: dict) -> dict | None:
 
 
 def choose(a: Args) -> None:
-    from agents.evaluate import read_records
-
     out = Path(a.out)
-    records = [r for p in sorted(out.glob("labels.*.jsonl")) for r in read_records(p)]
-    if not records:
-        raise UsageError(f"{out}: no labels.*.jsonl; run `python -m agents.tune_ranked --command label` first")
-    scored = {r["id"]: r for p in sorted(out.glob("llm.*.jsonl")) for r in read_records(p)}
+    records = read_labels(out, LABEL)
+    scored = {r["id"]: r for r in read_shards(out, "llm")}
     if scored:
         missing = [r["id"] for r in records if r["id"] not in scored]
         if missing:
