@@ -147,16 +147,23 @@ def picks(r: dict, weight: float, u: float = 0.0, t: float = 0.0) -> int:
 
 
 def figures(records: list[dict], weight: float, u: float = 0.0, t: float = 0.0) -> dict:
-    """Val figures of the picks under (weight, u, t): per hand and the hand-equal mean (None where a hand has none)."""
+    """Val figures of the picks under (weight, u, t) (`figures_of`)."""
+    return {"weight": weight, "llm_weight": u, "text_weight": t,
+            **figures_of(records, [picks(r, weight, u, t) for r in records])}
+
+
+def figures_of(records: list[dict], chosen: list[int]) -> dict:
+    """Val figures of labelled records' chosen candidates: per hand and the hand-equal mean (None where a hand has
+    none), as agents.report averages them."""
     per_hand: dict[str, dict] = {}
     for hand in sorted({r["hand"] for r in records}):
-        mine = [r for r in records if r["hand"] == hand]
-        chosen = [{f: r[f][picks(r, weight, u, t)] for f in FIGURES} for r in mine]
-        per_hand[hand] = {f: (float(np.mean(v)) if (v := [c[f] for c in chosen if c[f] is not None]) else None)
+        mine = [{f: r[f][j] for f in FIGURES} for r, j in zip(records, chosen) if r["hand"] == hand]
+        per_hand[hand] = {f: (float(np.mean(v)) if (v := [c[f] for c in mine if c[f] is not None]) else None)
                           for f in FIGURES}
         per_hand[hand]["n"] = len(mine)
-    mean = {f: float(np.mean([h[f] for h in per_hand.values() if h[f] is not None])) for f in FIGURES}
-    return {"weight": weight, "llm_weight": u, "text_weight": t, "mean": mean, "per_hand": per_hand}
+    mean = {f: (float(np.mean(v)) if (v := [h[f] for h in per_hand.values() if h[f] is not None]) else None)
+            for f in FIGURES}
+    return {"mean": mean, "per_hand": per_hand}
 
 
 def keeps_intention(row: dict, first: dict) -> bool:

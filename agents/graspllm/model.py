@@ -410,12 +410,18 @@ class GraspLLM(nn.Module):
             raise ValueError("log_likelihood: needs a model with the one-pass head (parallel_weight > 0), "
                              "without a retrieved context or contact tokens")
         hand = get_hand(hand).name
-        tokens, s = self.point_tokens(points, scale)
-        ids = torch.tensor([self.fmt.grasp_prompt(question, hand)])
-        h, _ = self.hidden(self.embed(ids, tokens, s.reshape(-1)[:1]))
-        logp = F.log_softmax(self.parallel_logits(h[:, -1], hand)[0], -1)  # (D, n_bins)
+        logp = F.log_softmax(self.parallel_logits(self.read(points, scale, question, hand)[None], hand)[0], -1)  # (D, n_bins)
         bins = torch.as_tensor(np.stack([self.binner.encode(hand, v) for v in vectors]), dtype=torch.long)  # (N, D)
         return logp[torch.arange(logp.shape[0]), bins].mean(-1).numpy()
+
+    @torch.no_grad()
+    def read(self, points, scale, question: str, hand: str) -> torch.Tensor:
+        """The LLM's last hidden state (width) at the hand token of the paper's prompt, having read the cloud and the
+        question: what the one-pass head decodes a grasp from."""
+        tokens, s = self.point_tokens(points, scale)
+        ids = torch.tensor([self.fmt.grasp_prompt(question, get_hand(hand).name)])
+        h, _ = self.hidden(self.embed(ids, tokens, s.reshape(-1)[:1]))
+        return h[0, -1]
 
     def grasp_vector(self, points, scale, question: str, hand: str, decode: str = "ar", **kw) -> np.ndarray:
         return self.grasp_with_contacts(points, scale, question, hand, decode, **kw)[0]

@@ -1,0 +1,204 @@
+"""Train the `chosen` agent's chooser (agents/chooser.py) on val samples whose every candidate was judged.
+
+    python -m agents.tune_ranked --command label --out outputs/tune_ranked                     # the labels (physics)
+    python -m agents.train_chooser --command features --labels outputs/tune_ranked [--shard 0/2]
+    python -m agents.train_chooser --command fit --labels outputs/tune_ranked --out outputs/chooser_v1
+
+One file, arguments at the top (CleanRL style).
+- `features`: for every sample that `agents.tune_ranked --command label` judged (its val split, the evaluation's
+  observations and seeds), retrieval's candidate rows (their source grasp ids), the text distances, and the
+  request's matches to each candidate's source annotation by each reader (agents.chooser: MiniLM, the LLM).
+  One line per sample in LABELS/chooser_features.<shard>.jsonl; a stopped run started again skips what is there.
+- `fit`: per reader of agents.chooser.READERS, FOLDS-fold cross-validation over the val OBJECTS (a fold's objects are
+  never in its training part): each sample's pick by the model trained on the other folds, and the val figures of
+  those picks (hand-equal means, as agents.tune_ranked.figures), next to retrieval's first candidate and `ranked`'s
+  picks (order weight 0 and its default). Kept: the reader of highest cross-validated Suc. among those whose part
+  hit and finger IoU are at least retrieval's first candidate's (agents.tune_ranked's rule); it is trained again on
+  all the labelled samples and written to OUT (config.json with the cross-validated figures, model.pt). The test
+  split is never read.
+Training target (listwise): a softmax over the request's candidates against the uniform distribution over those
+of highest utility = held + touched the named part (mid-level requests) + finger IoU (high-level requests).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.chooser import MATCHERS, READERS, Chooser, SourceAnnotations, candidate_features, make_readers, save_chooser
+from agents.fitted import N_CANDIDATES
+from agents.ranker import ORDER_WEIGHT, pick
+from agents.train_ranker import read_labels, read_shards, shard_of
+from agents.tune_ranked import LABEL, figures_of
+from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
+
+FOLDS = 5  # cross-validation folds over val objects: ~20 objects and ~350 requests held out per fold
+EPOCHS = 1500  # full-batch Adam steps: 6 weights; 400 steps at lr 3e-3 had not converged (CV part hit 0.870 vs 0.912)
+LR = 1e-2  # Adam on standardised features: a few hundred steps move a weight by ~1
+SEED = 0  # torch init of every fit (same for every reader and fold) and the fold deal
+
+
+@dataclass
+class Args:
+    command: str = arg("", "features | fit", required=True, choices=("features", "fit"))
+    labels: str = arg("outputs/tune_ranked", "the folder of agents.tune_ranked's labels (features are written there)")
+    dataset: str = arg("multigraspset_v2", "the labels' dataset (its val split; retrieval indexes its train split)")
+    ranker: str = arg("agents/checkpoints/ranker_v4", "the ranker whose log-odds the labels hold (recorded in OUT)")
+    out: str = arg("outputs/chooser_v1", "fit: the chooser checkpoint folder")
+    shard: str = arg("0/1", "features: i/n takes every n-th sample from the i-th")
+    split: str = arg("val", "features: the labels' split", choices=("val", "train"))
+    limit: int = arg(None, "features: the labels' --limit", type=int_at_least(1))
+    seed: int = arg(0, "the evaluation's run seed the labels were judged with", type=int_at_least(0))
+
+
+def features(a: Args) -> None:
+    from agents.evaluate import append_record
+    from agents.tune_ranked import each_sample
+
+    labels = Path(a.labels)
+    labelled = {r["id"]: r for r in read_labels(labels, LABEL)}
+    path = labels / f"chooser_features.{shard_of(a)[0]}.jsonl"
+    readers = make_readers("+".join(MATCHERS))
+    annotations = SourceAnnotations(a.dataset)
+    for s, _, obs, base in each_sample(a, path, labelled, desc="reading every request"):
+        rows = base.neighbours(obs, N_CANDIDATES)  # `candidates` of a retrieval base, as labelled
+        if len(rows) != len(labelled[s.id]["logit"]):
+            raise RuntimeError(f"{s.id}: {len(rows)} candidates, labelled with {len(labelled[s.id]['logit'])}: "
+                               "the index changed since `label`; label again into a new folder")
+        sources = annotations.of(base.index["grasp_id"][rows])
+        append_record(path, {"id": s.id, "object": s.object_id, "grasp_ids": [str(g) for g in base.index["grasp_id"][rows]],
+                             "d_text": [float(x) for x in base.text_distance(obs, rows)],
+                             **{k: r.match(str(obs.get("instruction", "")), sources).round(5).tolist()
+                                for k, r in readers.items()}})
+
+
+# --- fitting -----------------------------------------------------------------------------------------
+def utility(r: dict) -> np.ndarray:
+    """Per candidate: held + touched the named part (where named) + finger IoU (where fingers are named)."""
+    u = np.asarray(r["success"], np.float64)
+    if r["on_part"][0] is not None:
+        u = u + np.asarray(r["on_part"], np.float64)
+    if r["finger_jaccard"][0] is not None:
+        u = u + np.asarray(r["finger_jaccard"], np.float64)
+    return u
+
+
+def tensors(records: list[dict], reader: str) -> dict[str, torch.Tensor]:
+    """Candidate features and listwise targets (uniform over the candidates of highest utility) of records."""
+    read = [m for m in reader.split("+") if m != "none"]
+    x = np.stack([candidate_features(r["logit"], r["d_text"], {m: r[m] for m in read}) for r in records])
+    u = np.stack([utility(r) for r in records])
+    target = (u >= u.max(1, keepdims=True) - 1e-9).astype(np.float32)
+    return {"x": torch.as_tensor(x), "target": torch.as_tensor(target / target.sum(1, keepdims=True))}
+
+
+def train(data: dict[str, torch.Tensor]) -> Chooser:
+    torch.manual_seed(SEED)
+    model = Chooser()
+    flat = data["x"].reshape(-1, data["x"].shape[-1])
+    model.mean.copy_(flat.mean(0))
+    model.std.copy_(flat.std(0).clamp_min(1e-6))  # a feature that is constant (no reader) stays 0
+    opt = torch.optim.Adam(model.parameters(), lr=LR)
+    for _ in range(EPOCHS):
+        loss = -(data["target"] * torch.log_softmax(model(data["x"]), -1)).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.final_loss = float(loss.detach())
+    return model.eval()
+
+
+def choices(model: Chooser, data: dict[str, torch.Tensor]) -> list[int]:
+    with torch.no_grad():
+        return model(data["x"]).argmax(-1).tolist()
+
+
+def folds_of(records: list[dict]) -> np.ndarray:
+    """Each record's fold: objects shuffled (seeded) and dealt round-robin."""
+    objects = sorted({r["object"] for r in records})
+    order = np.random.default_rng(SEED).permutation(len(objects))
+    fold = {objects[k]: i % FOLDS for i, k in enumerate(order)}
+    return np.array([fold[r["object"]] for r in records])
+
+
+def cross_validate(records: list[dict], reader: str) -> list[int]:
+    """Each record's pick by the chooser trained on the folds that do not hold its object."""
+    fold, out = folds_of(records), np.zeros(len(records), np.int64)
+    for f in range(FOLDS):
+        train_part = [r for r, k in zip(records, fold) if k != f]
+        held = [r for r, k in zip(records, fold) if k == f]
+        out[fold == f] = choices(train(tensors(train_part, reader)), tensors(held, reader))
+    return out.tolist()
+
+
+def fit(a: Args) -> None:
+    labels = Path(a.labels)
+    records = read_labels(labels, LABEL)
+    feats = {r["id"]: r for r in read_shards(labels, "chooser_features")}
+    missing = [r["id"] for r in records if r["id"] not in feats]
+    if missing:
+        raise UsageError(f"{labels}: {len(missing)} labelled samples have no features (e.g. {missing[0]}); "
+                         "run `python -m agents.train_chooser --command features` to the end")
+    records = [{**r, **feats[r["id"]]} for r in records]
+    first = figures_of(records, [0] * len(records))["mean"]
+    rows = {"retrieval's first": first,
+            "ranked, order weight 0": figures_of(records, [pick(r["logit"], 0.0) for r in records])["mean"],
+            f"ranked, order weight {ORDER_WEIGHT}": figures_of(records, [pick(r["logit"], ORDER_WEIGHT) for r in records])["mean"],
+            "best of the candidates (utility)": figures_of(records, [int(np.argmax(utility(r))) for r in records])["mean"]}
+    t0 = time.process_time()
+    for reader in READERS:
+        rows[f"chooser, reader {reader} ({FOLDS}-fold CV)"] = figures_of(records, cross_validate(records, reader))["mean"]
+    for name, m in rows.items():
+        print(f"{name:<40} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  IoU {m['finger_jaccard']:.3f}  "
+              f"CD {m['cd_cm']:.2f}  Pen-d {m['pen_cm']:.3f}")
+    cv = {k: rows[f"chooser, reader {k} ({FOLDS}-fold CV)"] for k in READERS}
+    ok = [k for k in READERS if all(first[f] is None or cv[k][f] >= first[f] for f in ("on_part", "finger_jaccard"))]
+    if not ok:
+        print("no reader keeps retrieval's part hit and finger IoU under cross-validation: nothing written")
+        return
+    reader = max(ok, key=lambda k: (cv[k]["success"], -READERS.index(k)))
+    model = train(tensors(records, reader))
+    config = {"reader": reader, "ranker": a.ranker, "dataset": a.dataset, "n_candidates": N_CANDIDATES,
+              "weights": model.weights(), "samples": len(records), "objects": len({r["object"] for r in records}),
+              "labels": str(labels), "recipe": {"folds": FOLDS, "epochs": EPOCHS, "lr": LR, "seed": SEED},
+              "final_loss": model.final_loss, "cpu_s": round(time.process_time() - t0, 1), "val_figures": rows,
+              "rule": "highest cross-validated Suc. among the readers whose part hit and finger IoU are >= retrieval's "
+              "first candidate's", "args": asdict(a)}
+    save_chooser(model, make_folder(a.out), config)
+    plot(rows, Path(a.out) / "val_figures.png")
+    print(f"reader chosen: {reader}; weights {model.weights()}; {a.out}")
+
+
+def plot(rows: dict[str, dict], path: Path) -> None:
+    """Grouped bars: each choice's val Suc., part hit and finger IoU."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = (("success", "Suc."), ("on_part", "part hit (mid)"), ("finger_jaccard", "finger IoU (high)"))
+    x, width = np.arange(len(figs)), 0.8 / len(rows)
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    for i, (name, m) in enumerate(rows.items()):
+        ax.bar(x + (i - (len(rows) - 1) / 2) * width, [m[f] or 0 for f, _ in figs], width, label=name)
+    ax.set_xticks(x, [t for _, t in figs])
+    ax.set_ylim(0.5, 1.0)
+    ax.legend(fontsize=7, loc="lower left", ncol=2)
+    ax.set_title("choices among retrieval's 8 transfers on v2 val (hand-equal means)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = Args(**vars(parser_from_dataclass(Args, description=__doc__).parse_args(argv)))
+    torch.set_num_threads(1)
+    {"features": features, "fit": fit}[a.command](a)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run(main))
