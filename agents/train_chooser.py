@@ -35,7 +35,7 @@ from agents.train_ranker import read_labels, read_shards, shard_of
 from agents.tune_ranked import LABEL, figures_of
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
-FOLDS = 5  # cross-validation folds over val objects: ~20 objects and ~350 requests held out per fold
+FOLDS = 5  # cross-validation folds over val objects: v2 has 26, so ~5 objects and ~350 requests are held out per fold
 EPOCHS = 1500  # full-batch Adam steps: 6 weights; 400 steps at lr 3e-3 had not converged (CV part hit 0.870 vs 0.912)
 LR = 1e-2  # Adam on standardised features: a few hundred steps move a weight by ~1
 SEED = 0  # torch init of every fit (same for every reader and fold) and the fold deal

@@ -28,3 +28,17 @@ def held_lock():
             held.flush()
             yield
     return hold
+
+
+@pytest.fixture
+def observe():
+    """The first observation of a hand's env on one object (seed 0): what an agent's `act` reads."""
+    from mg_env.envs.grasp_env import MultiGraspEnv
+
+    def first(hand: str, obj: str) -> dict:
+        env = MultiGraspEnv(hand=hand, objects=[obj], split=None, metrics=None)
+        try:
+            return env.reset(seed=0, options={"object": obj})[0]
+        finally:
+            env.close()
+    return first

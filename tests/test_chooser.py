@@ -11,7 +11,6 @@ from agents.chooser import FEATURES, MATCHES, Chooser, SourceAnnotations, candid
 from agents.evaluate import append_record
 from agents.train_chooser import choices, main as train_chooser, tensors, train, utility
 from mg_env.cli import UsageError
-from mg_env.envs.grasp_env import MultiGraspEnv
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")  # the fixture predates recorded object geometry
@@ -47,15 +46,7 @@ def test_the_target_is_held_plus_the_intention_that_the_request_names():
     assert f.shape == (2, len(FEATURES)) and f[0, 0] == 10.0 and f[1, 1] == 1 and not f[:, 3:].any()  # clipped; place
 
 
-def observe(hand: str, obj: str) -> dict:
-    env = MultiGraspEnv(hand=hand, objects=[obj], split=None, metrics=None)
-    try:
-        return env.reset(seed=0, options={"object": obj})[0]
-    finally:
-        env.close()
-
-
-def test_the_agent_returns_the_candidate_its_chooser_scores_highest(tmp_path):
+def test_the_agent_returns_the_candidate_its_chooser_scores_highest(tmp_path, observe):
     model = Chooser()
     with torch.no_grad():  # only the reader's contact-text match counts
         model.linear.weight.zero_()

@@ -11,7 +11,6 @@ from agents.evaluate import read_records
 from agents.ranker import CLIP_CM, Ranked, grasp_features
 from agents.train_ranker import main as train_ranker
 from mg_env.cli import UsageError
-from mg_env.envs.grasp_env import MultiGraspEnv
 from mg_env.grasp import Grasp
 from mg_env.hands.surface import hand_points
 from mg_env.reference_grasps import good_grasps
@@ -19,16 +18,9 @@ from mg_env.reference_grasps import good_grasps
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
 
 
-def observe(hand: str, obj: str) -> dict:
-    env = MultiGraspEnv(hand=hand, objects=[obj], split=None, metrics=None)
-    try:
-        return env.reset(seed=0, options={"object": obj})[0]
-    finally:
-        env.close()
-
 
 @pytest.mark.parametrize("hand", ["allegro", "shadow", "panda"])
-def test_features_have_one_length_per_hand_and_a_far_grasp_touches_nothing(hand):
+def test_features_have_one_length_per_hand_and_a_far_grasp_touches_nothing(hand, observe):
     obj, g = good_grasps()[hand]
     obs = observe(hand, obj)
     far = Grasp(hand, g.position + np.array([0.0, 0.0, 0.4]), g.rotation, g.joints)
@@ -53,7 +45,7 @@ class Fixed(Agent):
         return self.grasps[:n]
 
 
-def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(monkeypatch):
+def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(monkeypatch, observe):
     obj, g = good_grasps()["allegro"]
     obs = observe("allegro", obj)
     props = [Grasp("allegro", g.position + np.array([0.0, 0.0, dz]), g.rotation, g.joints) for dz in (0.3, 0.0, 0.2)]
@@ -67,7 +59,7 @@ def test_ranked_returns_the_highest_scored_candidate_and_the_first_of_equals(mon
         Ranked({"allegro": None}, base=Fixed(props), n_candidates=0)
 
 
-def test_order_weight_keeps_the_base_order_unless_the_classifier_outweighs_it(monkeypatch):
+def test_order_weight_keeps_the_base_order_unless_the_classifier_outweighs_it(monkeypatch, observe):
     obj, g = good_grasps()["allegro"]
     obs = observe("allegro", obj)
     props = [Grasp("allegro", g.position + np.array([0.0, 0.0, dz]), g.rotation, g.joints) for dz in (0.3, 0.0, 0.2)]
@@ -136,7 +128,7 @@ def test_the_tuner_judges_every_candidate_as_the_evaluation_does_and_resumes(tmp
 
 
 @pytest.mark.slow
-def test_trainer_labels_by_physics_resumes_fits_and_the_agent_loads(tmp_path, isolated_library):
+def test_trainer_labels_by_physics_resumes_fits_and_the_agent_loads(tmp_path, isolated_library, observe):
     out = tmp_path / "ranker"
     args = ["--command", "label", "--dataset", str(FIXTURE), "--out", str(out), "--shard", "0/5"]
     assert train_ranker(args) == 0
