@@ -30,7 +30,7 @@ from mg_env.datasets.conversations import main_part
 from mg_env.grasp import Grasp
 from mg_env.hands import get_hand
 
-from .base import Agent, hand_of, register_agent
+from .base import CHECKPOINT_DIR, Agent, hand_of, register_agent
 from .ranker import load_scorers, scores
 
 MATCHERS = ("minilm", "llm")  # what can read the request (module docstring)
@@ -192,7 +192,8 @@ class Chosen(Agent):
         self.readers = make_readers(config["reader"])
         self.base = RetrievalAgent(dataset=dataset or config["dataset"], leave_out_query=leave_out_query, cache=cache)
         self.annotations = SourceAnnotations(self.base.config["dataset"])
-        self.scorers = load_scorers(config["ranker"])
+        ranker = Path(config["ranker"])  # a shipped ranker is found from any folder (and from the wheel)
+        self.scorers = load_scorers(ranker if ranker.exists() else CHECKPOINT_DIR / ranker.name)
         self.hands = tuple(h for h in self.base.hands if h in self.scorers)
         self.name = f"retrieval+chooser({config['reader']})"
         self.counts = {"grasps": 0, "first_kept": 0}
