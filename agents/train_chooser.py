@@ -32,7 +32,7 @@ from agents.chooser import MATCHERS, READERS, Chooser, SourceAnnotations, candid
 from agents.fitted import N_CANDIDATES
 from agents.ranker import ORDER_WEIGHT, pick
 from agents.train_ranker import read_labels, read_shards, shard_of
-from agents.tune_ranked import LABEL, figures_of
+from agents.tune_ranked import LABEL, figures_of, keeps_intention, line
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
 FOLDS = 5  # cross-validation folds over val objects: v2 has 26, so ~5 objects and ~350 requests are held out per fold
@@ -152,10 +152,9 @@ def fit(a: Args) -> None:
     for reader in READERS:
         rows[f"chooser, reader {reader} ({FOLDS}-fold CV)"] = figures_of(records, cross_validate(records, reader))["mean"]
     for name, m in rows.items():
-        print(f"{name:<40} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  IoU {m['finger_jaccard']:.3f}  "
-              f"CD {m['cd_cm']:.2f}  Pen-d {m['pen_cm']:.3f}")
+        print(f"{name:<40} {line(m)}")
     cv = {k: rows[f"chooser, reader {k} ({FOLDS}-fold CV)"] for k in READERS}
-    ok = [k for k in READERS if all(first[f] is None or cv[k][f] >= first[f] for f in ("on_part", "finger_jaccard"))]
+    ok = [k for k in READERS if keeps_intention({"mean": cv[k]}, first)]
     if not ok:
         print("no reader keeps retrieval's part hit and finger IoU under cross-validation: nothing written")
         return

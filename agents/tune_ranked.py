@@ -167,7 +167,8 @@ def figures_of(records: list[dict], chosen: list[int]) -> dict:
 
 
 def keeps_intention(row: dict, first: dict) -> bool:
-    return row["mean"]["on_part"] >= first["on_part"] and row["mean"]["finger_jaccard"] >= first["finger_jaccard"]
+    """Part hit and finger IoU at least the first candidate's (a figure no labelled sample names is kept)."""
+    return all(first[f] is None or row["mean"][f] >= first[f] for f in ("on_part", "finger_jaccard"))
 
 
 def best_of(rows: list[dict], first: dict) -> dict | None:
@@ -204,17 +205,20 @@ def choose(a: Args) -> None:
         {k: no_llm[k] for k in ("weight", "llm_weight", "text_weight", "mean")}})
     plot(rows, first, out / "choice.png")
     for r in rows + sorted((g for g in grid if keeps_intention(g, first)), key=lambda g: -g["mean"]["success"])[:10]:
-        m = r["mean"]
-        print(f"w={r['weight']:<6} u={r['llm_weight']:<5} t={r['text_weight']:<5} Suc {m['success']:.3f}  part hit {m['on_part']:.3f}  "
-              f"IoU {m['finger_jaccard']:.3f}  CD {m['cd_cm']:.2f}  Pen-d {m['pen_cm']:.3f}")
-    print(f"first candidate: Suc {first['success']:.3f}  part hit {first['on_part']:.3f}  IoU {first['finger_jaccard']:.3f}  "
-          f"CD {first['cd_cm']:.2f}")
+        print(f"w={r['weight']:<6} u={r['llm_weight']:<5} t={r['text_weight']:<5} {line(r['mean'])}")
+    print(f"first candidate: {line(first)}")
     print(f"chosen order_weight: {None if best is None else best['weight']} ({len(records)} val samples); {out / 'choice.json'}")
     for what, b in (("with the LLM's log-probability and the text distance", best_all), ("without the LLM", no_llm)):
         if scored:
             print(f"{what}: " + ("no weight keeps the intention" if b is None else
-                  f"order_weight {b['weight']}, llm_weight {b['llm_weight']}, text_weight {b['text_weight']} "
-                  f"(Suc. {b['mean']['success']:.3f}, part hit {b['mean']['on_part']:.3f}, IoU {b['mean']['finger_jaccard']:.3f})"))
+                  f"order_weight {b['weight']}, llm_weight {b['llm_weight']}, text_weight {b['text_weight']} ({line(b['mean'])})"))
+
+
+def line(m: dict) -> str:
+    """Val figures in one line ("-" for a figure no labelled sample names)."""
+    f = lambda x, spec=".3f": "-" if x is None else format(x, spec)  # noqa: E731
+    return (f"Suc {f(m['success'])}  part hit {f(m['on_part'])}  IoU {f(m['finger_jaccard'])}  CD {f(m['cd_cm'], '.2f')}  "
+            f"Pen-d {f(m['pen_cm'])}")
 
 
 def plot(rows: list[dict], first: dict, path: Path) -> None:
@@ -227,8 +231,9 @@ def plot(rows: list[dict], first: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.2))
     for ax, (f, title) in zip(axes, (("success", "Suc."), ("on_part", "part hit (mid)"),
                                       ("finger_jaccard", "finger IoU (high)"), ("cd_cm", "CD (cm)"))):
-        ax.plot(x, [r["mean"][f] for r in rows], "o-", label="ranked")
-        ax.axhline(first[f], color="grey", ls="--", label="first candidate (retrieval)")
+        ax.plot(x, [np.nan if r["mean"][f] is None else r["mean"][f] for r in rows], "o-", label="ranked")
+        if first[f] is not None:  # (None: no labelled sample names a part / fingers)
+            ax.axhline(first[f], color="grey", ls="--", label="first candidate (retrieval)")
         ax.set_xticks(x, [f"{r['weight']:g}" for r in rows], rotation=60, fontsize=7)
         ax.set_title(title)
         ax.set_xlabel("order_weight (log-odds per place)")
