@@ -122,11 +122,24 @@ class LLMReader:
         return np.array([scored.get(t, 0.0) for t in flat]).reshape(len(sources), MATCHES)
 
 
-def make_readers(reader: str) -> dict:
-    """{matcher name: its reader} of a chooser's `reader` (READERS)."""
+def matchers_of(reader: str) -> list[str]:
+    """The matchers (MATCHERS) a chooser's `reader` (READERS) reads with."""
     if reader not in READERS:
         raise ValueError(f"chooser: reader must be one of {READERS}, got {reader!r}")
-    return {m: {"minilm": MiniLMReader, "llm": LLMReader}[m]() for m in reader.split("+") if m != "none"}
+    return [m for m in reader.split("+") if m != "none"]
+
+
+def make_readers(reader: str) -> dict:
+    """{matcher name: its reader} of a chooser's `reader` (READERS)."""
+    return {m: {"minilm": MiniLMReader, "llm": LLMReader}[m]() for m in matchers_of(reader)}
+
+
+def read_request(readers: dict, annotations: SourceAnnotations, base, obs: dict, rows) -> tuple[np.ndarray, dict]:
+    """(retrieval's text distance of each of index rows `rows`, {matcher: (n, MATCHES) matches}) for `obs`'s
+    request: what the chooser reads besides the log-odds, the same in training (agents.train_chooser) and acting."""
+    sources = annotations.of(base.index["grasp_id"][rows])
+    instruction = str(obs.get("instruction", ""))
+    return base.text_distance(obs, rows), {m: r.match(instruction, sources) for m, r in readers.items()}
 
 
 def candidate_features(log_odds, d_text, matches: dict[str, np.ndarray]) -> np.ndarray:
@@ -211,9 +224,7 @@ class Chosen(Agent):
         """The candidate features of `proposals` (retrieval's transfers of index rows `rows`) for `obs`."""
         hand = get_hand(hand_of(obs)).name
         log_odds = scores(self.scorers[hand], proposals, obs["points"], obs["normals"])
-        sources = self.annotations.of(self.base.index["grasp_id"][rows])
-        matches = {m: r.match(str(obs.get("instruction", "")), sources) for m, r in self.readers.items()}
-        return candidate_features(log_odds, self.base.text_distance(obs, rows), matches)
+        return candidate_features(log_odds, *read_request(self.readers, self.annotations, self.base, obs, rows))
 
     def act(self, obs: dict) -> Grasp:
         self.check_hand(hand_of(obs))

@@ -28,11 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.chooser import MATCHERS, READERS, Chooser, SourceAnnotations, candidate_features, make_readers, save_chooser
+from agents.chooser import (MATCHERS, READERS, Chooser, SourceAnnotations, candidate_features, make_readers, matchers_of,
+                            read_request, save_chooser)
 from agents.fitted import N_CANDIDATES
-from agents.ranker import ORDER_WEIGHT, pick
+from agents.ranker import ORDER_WEIGHT
 from agents.train_ranker import read_labels, read_shards, shard_of
-from agents.tune_ranked import LABEL, figures_of, keeps_intention, line
+from agents.tune_ranked import LABEL, figures, figures_of, keeps_intention, line
 from mg_env.cli import UsageError, arg, int_at_least, make_folder, parser_from_dataclass, run
 
 FOLDS = 5  # cross-validation folds over val objects: v2 has 26, so ~5 objects and ~350 requests are held out per fold
@@ -68,11 +69,9 @@ def features(a: Args) -> None:
         if len(rows) != len(labelled[s.id]["logit"]):
             raise RuntimeError(f"{s.id}: {len(rows)} candidates, labelled with {len(labelled[s.id]['logit'])}: "
                                "the index changed since `label`; label again into a new folder")
-        sources = annotations.of(base.index["grasp_id"][rows])
+        d_text, matches = read_request(readers, annotations, base, obs, rows)
         append_record(path, {"id": s.id, "object": s.object_id, "grasp_ids": [str(g) for g in base.index["grasp_id"][rows]],
-                             "d_text": [float(x) for x in base.text_distance(obs, rows)],
-                             **{k: r.match(str(obs.get("instruction", "")), sources).round(5).tolist()
-                                for k, r in readers.items()}})
+                             "d_text": [float(x) for x in d_text], **{m: v.round(5).tolist() for m, v in matches.items()}})
 
 
 # --- fitting -----------------------------------------------------------------------------------------
@@ -88,7 +87,7 @@ def utility(r: dict) -> np.ndarray:
 
 def tensors(records: list[dict], reader: str) -> dict[str, torch.Tensor]:
     """Candidate features and listwise targets (uniform over the candidates of highest utility) of records."""
-    read = [m for m in reader.split("+") if m != "none"]
+    read = matchers_of(reader)
     x = np.stack([candidate_features(r["logit"], r["d_text"], {m: r[m] for m in read}) for r in records])
     u = np.stack([utility(r) for r in records])
     target = (u >= u.max(1, keepdims=True) - 1e-9).astype(np.float32)
@@ -143,10 +142,10 @@ def fit(a: Args) -> None:
         raise UsageError(f"{labels}: {len(missing)} labelled samples have no features (e.g. {missing[0]}); "
                          "run `python -m agents.train_chooser --command features` to the end")
     records = [{**r, **feats[r["id"]]} for r in records]
-    first = figures_of(records, [0] * len(records))["mean"]
+    first = figures(records, float("inf"))["mean"]  # weight inf: always the base's first candidate
     rows = {"retrieval's first": first,
-            "ranked, order weight 0": figures_of(records, [pick(r["logit"], 0.0) for r in records])["mean"],
-            f"ranked, order weight {ORDER_WEIGHT}": figures_of(records, [pick(r["logit"], ORDER_WEIGHT) for r in records])["mean"],
+            "ranked, order weight 0": figures(records, 0.0)["mean"],
+            f"ranked, order weight {ORDER_WEIGHT}": figures(records, ORDER_WEIGHT)["mean"],
             "best of the candidates (utility)": figures_of(records, [int(np.argmax(utility(r))) for r in records])["mean"]}
     t0 = time.process_time()
     for reader in READERS:
