@@ -34,17 +34,37 @@ from .base import CHECKPOINT_DIR, Agent, hand_of, register_agent
 from .ranker import load_scorers, scores
 
 MATCHERS = ("minilm", "llm")  # what can read the request (module docstring)
-READERS = ("none", "minilm", "llm", "minilm+llm")  # a chooser's readers: none, one, or both
 SOURCE_TEXTS = ("part", "contacts", "summary")  # a source's main part, its contact text, its contact summary
-MATCHES = len(SOURCE_TEXTS)  # a reader's features per candidate: its match to each source text
-FEATURES = ("log_odds", "place", "text_distance") + tuple(f"{m}_{t}" for m in MATCHERS for t in SOURCE_TEXTS)
+MATCHES = tuple(f"{m}_{t}" for m in MATCHERS for t in SOURCE_TEXTS)  # every match a reader can give a candidate
+BASE_FEATURES = ("log_odds", "place", "text_distance")  # what `ranked` knows of a candidate
+# a chooser's reading: the matches it adds to BASE_FEATURES. "minilm+llm contacts" reads with the LLM only the text
+# whose match carried weight in "minilm+llm" (chooser_v1: 0.21 a nat against ~0 for the part and the summary): a third
+# of the LLM's answers to score
+READERS = {"none": (), "minilm": MATCHES[:3], "llm": MATCHES[3:], "minilm+llm": MATCHES,
+           "minilm+llm contacts": MATCHES[:3] + ("llm_contacts",)}
 QUESTION = "Describe where the hand should touch the object."  # the LLM reader's question after the instruction
 TEXT_DIM = 384  # MiniLM (agents.common.TextEmbedder) embedding width
 LOG_ODDS_CLIP = 10.0  # the ranker's log-odds beyond +-10 (odds 22,000:1) say nothing more
 
 
+def features_of(reader: str) -> tuple[str, ...]:
+    """The candidate features a chooser with `reader` (READERS) scores."""
+    if reader not in READERS:
+        raise ValueError(f"chooser: reader must be one of {tuple(READERS)}, got {reader!r}")
+    return BASE_FEATURES + READERS[reader]
+
+
+def texts_read(features: tuple[str, ...]) -> dict[str, tuple[str, ...]]:
+    """{matcher: the SOURCE_TEXTS it matches} for the match features among `features` (no entry: not read)."""
+    unknown = [f for f in features if f not in BASE_FEATURES + MATCHES]
+    if unknown:
+        raise ValueError(f"chooser: unknown features {unknown}; allowed {BASE_FEATURES + MATCHES}")
+    out = {m: tuple(t for t in SOURCE_TEXTS if f"{m}_{t}" in features) for m in MATCHERS}
+    return {m: t for m, t in out.items() if t}
+
+
 class SourceAnnotations:
-    """Per candidate source (a train grasp of the dataset): the texts its annotation gives, in MATCHES order: its
+    """Per candidate source (a train grasp of the dataset): the texts its annotation gives, in SOURCE_TEXTS order: its
     main part's name ("" where no finger touches), its per-finger contact text, its summary (the contact text where
     there is none). The dataset's requests were written from these (mg_env.datasets.conversations)."""
 
@@ -75,9 +95,8 @@ class MiniLMReader:
             self.memo.update(zip(new, self.embedder.embed(new)))
         return np.stack([self.memo[t] if t else np.zeros(TEXT_DIM, np.float32) for t in texts])
 
-    def match(self, instruction: str, sources: list[tuple[str, ...]]) -> np.ndarray:
-        q = self.embed([instruction])[0]
-        return (self.embed([t for s in sources for t in s]) @ q).reshape(len(sources), MATCHES)
+    def match(self, instruction: str, texts: list[str]) -> np.ndarray:
+        return self.embed(texts) @ self.embed([instruction])[0]
 
 
 class LLMReader:
@@ -115,60 +134,64 @@ class LLMReader:
             res[i] = float(np.mean(lp))
         return res
 
-    def match(self, instruction: str, sources: list[tuple[str, ...]]) -> np.ndarray:
-        flat = [t for s in sources for t in s]
-        unique = sorted({t for t in flat if t})
+    def match(self, instruction: str, texts: list[str]) -> np.ndarray:
+        unique = sorted({t for t in texts if t})
         scored = dict(zip(unique, self.log_prob(instruction, unique))) if unique else {}
-        return np.array([scored.get(t, 0.0) for t in flat]).reshape(len(sources), MATCHES)
+        return np.array([scored.get(t, 0.0) for t in texts])
 
 
-def matchers_of(reader: str) -> list[str]:
-    """The matchers (MATCHERS) a chooser's `reader` (READERS) reads with."""
-    if reader not in READERS:
-        raise ValueError(f"chooser: reader must be one of {READERS}, got {reader!r}")
-    return [m for m in reader.split("+") if m != "none"]
+def make_readers(features: tuple[str, ...]) -> dict:
+    """{matcher name: its reader} of the matchers that `features` read."""
+    return {m: {"minilm": MiniLMReader, "llm": LLMReader}[m]() for m in texts_read(features)}
 
 
-def make_readers(reader: str) -> dict:
-    """{matcher name: its reader} of a chooser's `reader` (READERS)."""
-    return {m: {"minilm": MiniLMReader, "llm": LLMReader}[m]() for m in matchers_of(reader)}
-
-
-def read_request(readers: dict, annotations: SourceAnnotations, base, obs: dict, rows) -> tuple[np.ndarray, dict]:
-    """(retrieval's text distance of each of index rows `rows`, {matcher: (n, MATCHES) matches}) for `obs`'s
-    request: what the chooser reads besides the log-odds, the same in training (agents.train_chooser) and acting."""
+def read_request(readers: dict, annotations: SourceAnnotations, base, obs: dict, rows,
+                 features: tuple[str, ...] = MATCHES) -> tuple[np.ndarray, dict]:
+    """(retrieval's text distance of each of index rows `rows`, {match feature: (n,) matches}) for `obs`'s request,
+    each match of `features` by its reader in `readers`: what the chooser reads besides the log-odds, the same in
+    training (agents.train_chooser) and acting. Each reader scores only the texts asked of it."""
     sources = annotations.of(base.index["grasp_id"][rows])
     instruction = str(obs.get("instruction", ""))
-    return base.text_distance(obs, rows), {m: r.match(instruction, sources) for m, r in readers.items()}
+    matches = {}
+    for m, texts in texts_read(features).items():
+        cols = [SOURCE_TEXTS.index(t) for t in texts]
+        flat = readers[m].match(instruction, [s[c] for s in sources for c in cols])
+        matches.update({f"{m}_{t}": flat[k::len(cols)] for k, t in enumerate(texts)})
+    return base.text_distance(obs, rows), matches
 
 
-def candidate_features(log_odds, d_text, matches: dict[str, np.ndarray]) -> np.ndarray:
-    """(n, len(FEATURES)) of a request's n candidates in the base's order: the ranker's log-odds (clipped), the
-    place, retrieval's text distance and each reader's (n, MATCHES) matches (zeros for a matcher not read)."""
+def candidate_features(log_odds, d_text, matches: dict[str, np.ndarray], features: tuple[str, ...]) -> np.ndarray:
+    """(n, len(features)) of a request's n candidates in the base's order: of BASE_FEATURES the ranker's log-odds
+    (clipped), the place and retrieval's text distance; of MATCHES the reader's match in `matches`."""
     n = len(log_odds)
-    base = np.stack([np.clip(log_odds, -LOG_ODDS_CLIP, LOG_ODDS_CLIP), np.arange(n, dtype=np.float64), d_text], 1)
-    read = [np.asarray(matches[m], np.float64) if m in matches else np.zeros((n, MATCHES)) for m in MATCHERS]
-    return np.concatenate([base] + read, 1).astype(np.float32)
+    base = {"log_odds": np.clip(log_odds, -LOG_ODDS_CLIP, LOG_ODDS_CLIP), "place": np.arange(n, dtype=np.float64),
+            "text_distance": d_text}
+    missing = [f for f in features if f not in base and f not in matches]
+    if missing:
+        raise ValueError(f"chooser: no matches read for features {missing}")
+    return np.stack([np.asarray(base[f] if f in base else matches[f], np.float64) for f in features], 1).astype(np.float32)
 
 
 class Chooser(torch.nn.Module):
-    """A linear score of the candidate features (FEATURES, standardised): `ranked`'s log-odds - w * place, with
+    """A linear score of the candidate features (`features`, standardised): `ranked`'s log-odds - w * place, with
     every weight learned and the reader's matches added."""
 
-    def __init__(self):
+    def __init__(self, features: tuple[str, ...]):
         super().__init__()
-        self.linear = torch.nn.Linear(len(FEATURES), 1)
-        self.register_buffer("mean", torch.zeros(len(FEATURES)))
-        self.register_buffer("std", torch.ones(len(FEATURES)))
+        texts_read(features)  # the names are checked
+        self.features = tuple(features)
+        self.linear = torch.nn.Linear(len(features), 1)
+        self.register_buffer("mean", torch.zeros(len(features)))
+        self.register_buffer("std", torch.ones(len(features)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """(B, n, len(FEATURES)) -> scores (B, n)."""
+        """(B, n, len(features)) -> scores (B, n)."""
         return self.linear((features - self.mean) / self.std).squeeze(-1)
 
     def weights(self) -> dict[str, float]:
         """The weight of each feature in its own units (per unit of log-odds, per place, ...)."""
         w = (self.linear.weight[0] / self.std).detach().numpy()
-        return {f: float(x) for f, x in zip(FEATURES, w)}
+        return {f: float(x) for f, x in zip(self.features, w)}
 
 
 def save_chooser(model: Chooser, folder: str | Path, config: dict) -> Path:
@@ -183,9 +206,12 @@ def load_chooser(folder: str | Path) -> tuple[Chooser, dict]:
     folder = Path(folder)
     if not (folder / "model.pt").exists():
         raise FileNotFoundError(f"chooser checkpoint {str(folder)!r} has no model.pt (agents.train_chooser writes it)")
-    model = Chooser()
+    config = json.loads((folder / "config.json").read_text())
+    if "features" not in config:
+        raise ValueError(f"chooser checkpoint {str(folder)!r}: config.json names no 'features' (agents.train_chooser writes them)")
+    model = Chooser(tuple(config["features"]))
     model.load_state_dict(torch.load(folder / "model.pt", map_location="cpu", weights_only=True))
-    return model.eval(), json.loads((folder / "config.json").read_text())
+    return model.eval(), config
 
 
 @register_agent("chosen")
@@ -202,7 +228,7 @@ class Chosen(Agent):
         from .retrieval import RetrievalAgent
 
         self.model, self.config = model, config
-        self.readers = make_readers(config["reader"])
+        self.readers = make_readers(model.features)
         self.base = RetrievalAgent(dataset=dataset or config["dataset"], leave_out_query=leave_out_query, cache=cache)
         self.annotations = SourceAnnotations(self.base.config["dataset"])
         ranker = Path(config["ranker"])  # a shipped ranker is found from any folder (and from the wheel)
@@ -224,7 +250,8 @@ class Chosen(Agent):
         """The candidate features of `proposals` (retrieval's transfers of index rows `rows`) for `obs`."""
         hand = get_hand(hand_of(obs)).name
         log_odds = scores(self.scorers[hand], proposals, obs["points"], obs["normals"])
-        return candidate_features(log_odds, *read_request(self.readers, self.annotations, self.base, obs, rows))
+        read = read_request(self.readers, self.annotations, self.base, obs, rows, self.model.features)
+        return candidate_features(log_odds, *read, self.model.features)
 
     def act(self, obs: dict) -> Grasp:
         self.check_hand(hand_of(obs))

@@ -9,15 +9,16 @@ One file, arguments at the top (CleanRL style).
   observations and seeds), retrieval's candidate rows (their source grasp ids), the text distances, and the
   request's matches to each candidate's source annotation by each reader (agents.chooser: MiniLM, the LLM).
   One line per sample in LABELS/chooser_features.<shard>.jsonl; a stopped run started again skips what is there.
-- `fit`: per reader of agents.chooser.READERS, FOLDS-fold cross-validation over the val OBJECTS (a fold's objects are
-  never in its training part): each sample's pick by the model trained on the other folds, and the val figures of
-  those picks (hand-equal means, as agents.tune_ranked.figures), next to retrieval's first candidate and `ranked`'s
-  picks (order weight 0 and its default). Kept: the reader of highest cross-validated Suc. among those whose part
-  hit and finger IoU are at least retrieval's first candidate's (agents.tune_ranked's rule); it is trained again on
-  all the labelled samples and written to OUT (config.json with the cross-validated figures, model.pt). The test
-  split is never read.
+- `fit`: per reader of agents.chooser.READERS and per CD weight of CD_WEIGHTS, FOLDS-fold cross-validation over
+  the val OBJECTS (a fold's objects are never in its training part): each sample's pick by the model trained on the
+  other folds, and the val figures of those picks (hand-equal means, as agents.tune_ranked.figures), next to
+  retrieval's first candidate and `ranked`'s picks (order weight 0 and its default). Kept (`pick`): the highest
+  cross-validated Suc. among those whose part hit, finger IoU and CD are at least as good as retrieval's first
+  candidate's, a near tie (SUC_TIE) going to the one reading fewer texts; it is trained again on all the labelled
+  samples and written to OUT (config.json with the cross-validated figures, model.pt). The test split is never read.
 Training target (listwise): a softmax over the request's candidates against the uniform distribution over those
-of highest utility = held + touched the named part (mid-level requests) + finger IoU (high-level requests).
+of highest utility = held + touched the named part (mid-level requests) + finger IoU (high-level requests)
+- CD weight x CD.
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.chooser import (MATCHERS, READERS, Chooser, SourceAnnotations, candidate_features, make_readers, matchers_of,
+from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, make_readers,
                             read_request, save_chooser)
 from agents.fitted import N_CANDIDATES
 from agents.ranker import ORDER_WEIGHT
@@ -40,6 +41,13 @@ FOLDS = 5  # cross-validation folds over val objects: v2 has 26, so ~5 objects a
 EPOCHS = 1500  # full-batch Adam steps: 6 weights; 400 steps at lr 3e-3 had not converged (CV part hit 0.870 vs 0.912)
 LR = 1e-2  # Adam on standardised features: a few hundred steps move a weight by ~1
 SEED = 0  # torch init of every fit (same for every reader and fold) and the fold deal
+# utility per cm of CD (the candidate's distance to the request's own grasp): 0 leaves CD out; 0.1 makes a centimetre
+# worth a tenth of a held grasp or of a touched part, so it breaks ties among the candidates that hold and touch
+# what was asked (v2 val: ~6 of 8 do) towards the one nearest the annotated grasp, and rarely outvotes more
+CD_WEIGHTS = (0.0, 0.1)
+# two cross-validated Suc. within 0.005 (9 of 1,727 requests; a fold's refit moves ~0.003) are a tie: the choice
+# reading fewer texts wins (cheaper per grasp: the LLM's texts cost ~0.4 s CPU each), then the smaller CD weight
+SUC_TIE = 0.005
 
 
 @dataclass
@@ -62,7 +70,7 @@ def features(a: Args) -> None:
     labels = Path(a.labels)
     labelled = {r["id"]: r for r in read_labels(labels, LABEL)}
     path = labels / f"chooser_features.{shard_of(a)[0]}.jsonl"
-    readers = make_readers("+".join(MATCHERS))
+    readers = make_readers(MATCHES)
     annotations = SourceAnnotations(a.dataset)
     for s, _, obs, base in each_sample(a, path, labelled, desc="reading every request"):
         rows = base.neighbours(obs, N_CANDIDATES)  # `candidates` of a retrieval base, as labelled
@@ -71,13 +79,17 @@ def features(a: Args) -> None:
                                "the index changed since `label`; label again into a new folder")
         d_text, matches = read_request(readers, annotations, base, obs, rows)
         append_record(path, {"id": s.id, "object": s.object_id, "grasp_ids": [str(g) for g in base.index["grasp_id"][rows]],
-                             "d_text": [float(x) for x in d_text], **{m: v.round(5).tolist() for m, v in matches.items()}})
+                             "d_text": [float(x) for x in d_text],
+                             **{f: np.round(v, 5).tolist() for f, v in matches.items()}})
 
 
 # --- fitting -----------------------------------------------------------------------------------------
-def utility(r: dict) -> np.ndarray:
-    """Per candidate: held + touched the named part (where named) + finger IoU (where fingers are named)."""
+def utility(r: dict, cd_weight: float = 0.0) -> np.ndarray:
+    """Per candidate: held + touched the named part (where named) + finger IoU (where fingers are named)
+    - cd_weight x CD in cm."""
     u = np.asarray(r["success"], np.float64)
+    if cd_weight:
+        u = u - cd_weight * np.asarray(r["cd_cm"], np.float64)
     if r["on_part"][0] is not None:
         u = u + np.asarray(r["on_part"], np.float64)
     if r["finger_jaccard"][0] is not None:
@@ -85,21 +97,22 @@ def utility(r: dict) -> np.ndarray:
     return u
 
 
-def tensors(records: list[dict], reader: str) -> dict[str, torch.Tensor]:
+def tensors(records: list[dict], reader: str, cd_weight: float = 0.0) -> dict[str, torch.Tensor]:
     """Candidate features and listwise targets (uniform over the candidates of highest utility) of records."""
-    read = matchers_of(reader)
-    x = np.stack([candidate_features(r["logit"], r["d_text"], {m: r[m] for m in read}) for r in records])
-    u = np.stack([utility(r) for r in records])
+    feats = features_of(reader)
+    x = np.stack([candidate_features(r["logit"], r["d_text"], r, feats) for r in records])
+    u = np.stack([utility(r, cd_weight) for r in records])
     target = (u >= u.max(1, keepdims=True) - 1e-9).astype(np.float32)
-    return {"x": torch.as_tensor(x), "target": torch.as_tensor(target / target.sum(1, keepdims=True))}
+    return {"x": torch.as_tensor(x), "target": torch.as_tensor(target / target.sum(1, keepdims=True)),
+            "features": feats}
 
 
 def train(data: dict[str, torch.Tensor]) -> Chooser:
     torch.manual_seed(SEED)
-    model = Chooser()
+    model = Chooser(data["features"])
     flat = data["x"].reshape(-1, data["x"].shape[-1])
     model.mean.copy_(flat.mean(0))
-    model.std.copy_(flat.std(0).clamp_min(1e-6))  # a feature that is constant (no reader) stays 0
+    model.std.copy_(flat.std(0).clamp_min(1e-6))  # a feature that is constant stays 0
     opt = torch.optim.Adam(model.parameters(), lr=LR)
     for _ in range(EPOCHS):
         loss = -(data["target"] * torch.log_softmax(model(data["x"]), -1)).sum(-1).mean()
@@ -123,13 +136,13 @@ def folds_of(records: list[dict]) -> np.ndarray:
     return np.array([fold[r["object"]] for r in records])
 
 
-def cross_validate(records: list[dict], reader: str) -> list[int]:
+def cross_validate(records: list[dict], reader: str, cd_weight: float) -> list[int]:
     """Each record's pick by the chooser trained on the folds that do not hold its object."""
     fold, out = folds_of(records), np.zeros(len(records), np.int64)
     for f in range(FOLDS):
         train_part = [r for r, k in zip(records, fold) if k != f]
         held = [r for r, k in zip(records, fold) if k == f]
-        out[fold == f] = choices(train(tensors(train_part, reader)), tensors(held, reader))
+        out[fold == f] = choices(train(tensors(train_part, reader, cd_weight)), tensors(held, reader, cd_weight))
     return out.tolist()
 
 
@@ -148,26 +161,41 @@ def fit(a: Args) -> None:
             f"ranked, order weight {ORDER_WEIGHT}": figures(records, ORDER_WEIGHT)["mean"],
             "best of the candidates (utility)": figures_of(records, [int(np.argmax(utility(r))) for r in records])["mean"]}
     t0 = time.process_time()
+    cv = {}
     for reader in READERS:
-        rows[f"chooser, reader {reader} ({FOLDS}-fold CV)"] = figures_of(records, cross_validate(records, reader))["mean"]
+        for w in CD_WEIGHTS:
+            name = f"chooser, reader {reader}, CD weight {w} ({FOLDS}-fold CV)"
+            rows[name] = cv[reader, w] = figures_of(records, cross_validate(records, reader, w))["mean"]
     for name, m in rows.items():
-        print(f"{name:<40} {line(m)}")
-    cv = {k: rows[f"chooser, reader {k} ({FOLDS}-fold CV)"] for k in READERS}
-    ok = [k for k in READERS if keeps_intention({"mean": cv[k]}, first)]
-    if not ok:
-        print("no reader keeps retrieval's part hit and finger IoU under cross-validation: nothing written")
+        print(f"{name:<58} {line(m)}")
+    kept = pick(cv, first)
+    if kept is None:
+        print("no chooser keeps retrieval's part hit, finger IoU and CD under cross-validation: nothing written")
         return
-    reader = max(ok, key=lambda k: (cv[k]["success"], -READERS.index(k)))
-    model = train(tensors(records, reader))
-    config = {"reader": reader, "ranker": a.ranker, "dataset": a.dataset, "n_candidates": N_CANDIDATES,
+    reader, cd_weight = kept
+    model = train(tensors(records, reader, cd_weight))
+    config = {"reader": reader, "features": list(model.features), "cd_weight": cd_weight, "ranker": a.ranker,
+              "dataset": a.dataset, "n_candidates": N_CANDIDATES,
               "weights": model.weights(), "samples": len(records), "objects": len({r["object"] for r in records}),
               "labels": str(labels), "recipe": {"folds": FOLDS, "epochs": EPOCHS, "lr": LR, "seed": SEED},
               "final_loss": model.final_loss, "cpu_s": round(time.process_time() - t0, 1), "val_figures": rows,
-              "rule": "highest cross-validated Suc. among the readers whose part hit and finger IoU are >= retrieval's "
-              "first candidate's", "args": asdict(a)}
+              "rule": f"highest cross-validated Suc. among the (reader, CD weight) whose part hit, finger IoU and CD "
+              f"are at least as good as retrieval's first candidate's; Suc. within {SUC_TIE} tie: fewer texts read, "
+              "then the smaller CD weight", "args": asdict(a)}
     save_chooser(model, make_folder(a.out), config)
     plot(rows, Path(a.out) / "val_figures.png")
-    print(f"reader chosen: {reader}; weights {model.weights()}; {a.out}")
+    print(f"chosen: reader {reader}, CD weight {cd_weight}; weights {model.weights()}; {a.out}")
+
+
+def pick(cv: dict[tuple[str, float], dict], first: dict) -> tuple[str, float] | None:
+    """The rule (config's "rule"): among the (reader, CD weight) keeping retrieval's first candidate's part hit,
+    finger IoU (agents.tune_ranked.keeps_intention) and CD, those within SUC_TIE of the best Suc.; of them the one
+    reading fewest texts, then of the smaller CD weight."""
+    ok = [k for k, m in cv.items() if keeps_intention({"mean": m}, first) and m["cd_cm"] <= first["cd_cm"]]
+    if not ok:
+        return None
+    best = max(cv[k]["success"] for k in ok)
+    return min((k for k in ok if cv[k]["success"] >= best - SUC_TIE), key=lambda k: (len(READERS[k[0]]), k[1]))
 
 
 def plot(rows: dict[str, dict], path: Path) -> None:

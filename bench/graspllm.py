@@ -5,7 +5,8 @@
 Times are process CPU time (time.process_time: wall time on the shared machine measures the neighbours),
 medians over objects x hands, of the agent alone and of `fitted` around it (8 candidates where the model gives
 several, ranked by the fit cost, the best fitted), for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
-64 point tokens. Without a checkpoint the same architecture is built untrained (speed does not depend on
+64 point tokens; and of the `chosen` agent (`--chooser`: retrieval's 8 transfers, the hold classifier, the readers
+of the instruction, zero-shot SmolLM2 among them, and the chooser). Without a checkpoint the same architecture is built untrained (speed does not depend on
 the weights; bounds from docs/datasets/multigraspset_v0). Target: <= 1.5 s per grasp, fit included. Writes
 bench/results/graspllm.json.
 """
@@ -77,6 +78,15 @@ def time_decoders(model: GraspLLM, n: int) -> dict:
     return out
 
 
+def time_chosen(checkpoint: str, n: int) -> dict:
+    """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (its reader included)."""
+    from agents.base import make_agent
+
+    agent = make_agent("chosen", checkpoint=checkpoint)
+    return {"checkpoint": str(Path(checkpoint).relative_to(ROOT) if Path(checkpoint).is_relative_to(ROOT) else checkpoint),
+            "reader": agent.config["reader"], **time_agent(agent, observations(n))}
+
+
 def time_training(model: GraspLLM, steps: int = 4) -> dict:
     """Stage-2 forward + backward tokens/s on the fixture's conversations (LoRA on)."""
     from agents.graspllm.train import build_sets
@@ -109,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = Parser(description=__doc__)
     ap.add_argument("--checkpoint", default=str(ROOT / "agents/checkpoints/graspllm_cpu_mix_v1"),
                     help="the model timed (without one: the untrained cpu recipe)")
+    ap.add_argument("--chooser", default=str(ROOT / "agents/checkpoints/chooser_v2"), help="the `chosen` agent's checkpoint")
     ap.add_argument("--n", type=int_at_least(1), default=5, help="objects (x 3 hands) per decoder")
     ap.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads")
     ap.add_argument("--out", default=str(ROOT / "bench/results/graspllm.json"), help="figures file (JSON)")
@@ -125,12 +136,14 @@ def main(argv: list[str] | None = None) -> int:
         model, source = GraspLLM(cfg, bounds, encoder=enc).eval(), "untrained cpu recipe (no checkpoint)"
     load_s = time.process_time() - c0
     res = {"model": source, "config": model.cfg.to_dict(), "threads": args.threads, "load_cpu_s": load_s,
-           "decoders": time_decoders(model, args.n), "training": time_training(model),
+           "decoders": time_decoders(model, args.n), "chosen": time_chosen(args.chooser, args.n),
+           "training": time_training(model),
            "cpu": platform.processor() or platform.machine(),
            "target": "median time per grasp <= 1.5 s, fitting and ranking included (issue 25)"}
     out = Path(args.out)
     atomic_write_json(out, res)
-    print(json.dumps(res["decoders"], indent=1), json.dumps(res["training"], indent=1), f"-> {out}")
+    print(json.dumps(res["decoders"], indent=1), json.dumps(res["chosen"], indent=1), json.dumps(res["training"], indent=1),
+          f"-> {out}")
     return 0
 
 
