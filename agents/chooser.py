@@ -19,6 +19,7 @@ of every candidate of val requests, and the reader chosen by cross-validation ov
 """
 from __future__ import annotations
 
+import copy
 import json
 import warnings
 from pathlib import Path
@@ -45,6 +46,16 @@ READERS = {"none": (), "minilm": MATCHES[:3], "llm": MATCHES[3:], "minilm+llm": 
 QUESTION = "Describe where the hand should touch the object."  # the LLM reader's question after the instruction
 TEXT_DIM = 384  # MiniLM (agents.common.TextEmbedder) embedding width
 LOG_ODDS_CLIP = 10.0  # the ranker's log-odds beyond +-10 (odds 22,000:1) say nothing more
+
+
+def length_groups(lengths: list[int]) -> list[list[int]]:
+    """Indices of `lengths` in at most two batches, split where the padded cells (batch size x its longest) are
+    fewest: the texts of one request run 1-30 tokens, so one batch pads ~40 % of its cells."""
+    order = sorted(range(len(lengths)), key=lambda i: lengths[i])
+    n, sizes = len(order), [lengths[i] for i in order]
+    cost = lambda k: k * sizes[k - 1] + (n - k) * (sizes[-1] if k < n else 0)  # noqa: E731 - first k, then the rest
+    k = min(range(1, n + 1), key=lambda k: (cost(k), -k))
+    return [order[:k], order[k:]] if k < n else [order]
 
 
 def features_of(reader: str) -> tuple[str, ...]:
@@ -111,27 +122,33 @@ class LLMReader:
 
     @torch.no_grad()
     def log_prob(self, instruction: str, texts: list[str]) -> np.ndarray:
-        """Mean per-token log-probability of each text as the answer (the prompt run once, its cache shared)."""
+        """Mean per-token log-probability of each text as the answer: the prompt run once, its key/value cache shared
+        by the texts, which run as batches of like length (`length_groups`), and the vocabulary head applied only
+        where a text's next token is scored (not to the padding)."""
         prompt = self.tok.encode(f"<|im_start|>user\n{instruction}\n{QUESTION}<|im_end|>\n<|im_start|>assistant\n")
-        out = self.model(input_ids=torch.tensor([prompt]), use_cache=True)
-        cache, last = out.past_key_values, torch.log_softmax(out.logits[0, -1].float(), -1)
+        out = self.model.model(input_ids=torch.tensor([prompt]), use_cache=True)
+        cache = out.past_key_values
+        last = torch.log_softmax(self.model.lm_head(out.last_hidden_state[0, -1]).float(), -1)
         answers = [self.tok.encode(t) for t in texts]
-        width = max(len(a) for a in answers)
-        ids = torch.zeros(len(texts), width, dtype=torch.long)
-        mask = torch.zeros(len(texts), len(prompt) + width, dtype=torch.long)
-        mask[:, :len(prompt)] = 1
-        for i, a in enumerate(answers):
-            ids[i, :len(a)] = torch.tensor(a)
-            mask[i, len(prompt):len(prompt) + len(a)] = 1
-        cache.batch_repeat_interleave(len(texts))
-        with warnings.catch_warnings():  # transformers renames `past_key_values` (FutureWarning on every call)
-            warnings.simplefilter("ignore", FutureWarning)
-            out = self.model(input_ids=ids, attention_mask=mask, past_key_values=cache)
-        logp = torch.log_softmax(out.logits.float(), -1)
         res = np.zeros(len(texts))
-        for i, a in enumerate(answers):  # the first answer token from the prompt's last state, the rest from the answer's
-            lp = [float(last[a[0]])] + [float(logp[i, t - 1, a[t]]) for t in range(1, len(a))]
-            res[i] = float(np.mean(lp))
+        for group in length_groups([len(a) for a in answers]):
+            width = max(len(answers[i]) for i in group)
+            ids = torch.zeros(len(group), width, dtype=torch.long)
+            mask = torch.zeros(len(group), len(prompt) + width, dtype=torch.long)
+            mask[:, :len(prompt)] = 1
+            for row, i in enumerate(group):
+                ids[row, :len(answers[i])] = torch.tensor(answers[i])
+                mask[row, len(prompt):len(prompt) + len(answers[i])] = 1
+            shared = copy.deepcopy(cache)
+            shared.batch_repeat_interleave(len(group))
+            with warnings.catch_warnings():  # transformers renames `past_key_values` (FutureWarning on every call)
+                warnings.simplefilter("ignore", FutureWarning)
+                hidden = self.model.model(input_ids=ids, attention_mask=mask, past_key_values=shared).last_hidden_state
+            for row, i in enumerate(group):  # the first answer token from the prompt's last state, the rest from the answer's
+                a = answers[i]
+                lp = torch.log_softmax(self.model.lm_head(hidden[row, :len(a) - 1]).float(), -1)
+                rest = lp[torch.arange(len(a) - 1), torch.tensor(a[1:], dtype=torch.long)]
+                res[i] = float((last[a[0]] + rest.sum()) / len(a))
         return res
 
     def match(self, instruction: str, texts: list[str]) -> np.ndarray:

@@ -183,7 +183,7 @@ def fit(a: Args) -> None:
               f"are at least as good as retrieval's first candidate's; Suc. within {SUC_TIE} tie: fewer texts read, "
               "then the smaller CD weight", "args": asdict(a)}
     save_chooser(model, make_folder(a.out), config)
-    plot(rows, Path(a.out) / "val_figures.png")
+    plot(rows, Path(a.out) / "val_figures.png", f"chooser, reader {reader}, CD weight {cd_weight} ({FOLDS}-fold CV)")
     print(f"chosen: reader {reader}, CD weight {cd_weight}; weights {model.weights()}; {a.out}")
 
 
@@ -198,22 +198,31 @@ def pick(cv: dict[tuple[str, float], dict], first: dict) -> tuple[str, float] | 
     return min((k for k in ok if cv[k]["success"] >= best - SUC_TIE), key=lambda k: (len(READERS[k[0]]), k[1]))
 
 
-def plot(rows: dict[str, dict], path: Path) -> None:
-    """Grouped bars: each choice's val Suc., part hit and finger IoU."""
+def plot(rows: dict[str, dict], path: Path, kept: str | None = None) -> None:
+    """One panel per figure (Suc., part hit, finger IoU), a horizontal bar per choice; retrieval's first as a dashed
+    line, the kept choice in a colour of its own."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figs = (("success", "Suc."), ("on_part", "part hit (mid)"), ("finger_jaccard", "finger IoU (high)"))
-    x, width = np.arange(len(figs)), 0.8 / len(rows)
-    fig, ax = plt.subplots(figsize=(9, 3.6))
-    for i, (name, m) in enumerate(rows.items()):
-        ax.bar(x + (i - (len(rows) - 1) / 2) * width, [m[f] or 0 for f, _ in figs], width, label=name)
-    ax.set_xticks(x, [t for _, t in figs])
-    ax.set_ylim(0.5, 1.0)
-    ax.legend(fontsize=7, loc="lower left", ncol=2)
-    ax.set_title("choices among retrieval's 8 transfers on v2 val (hand-equal means)")
+    names = list(rows)
+    fig, axes = plt.subplots(1, len(figs), figsize=(11, 0.32 * len(names) + 1.2), sharey=True)
+    for ax, (f, title) in zip(axes, figs):
+        values = [rows[n][f] or 0 for n in names]
+        colours = ["tab:red" if n == kept else "tab:gray" if "CV" not in n else "tab:blue" for n in names]
+        ax.barh(range(len(names)), values, color=colours)
+        ax.axvline(rows["retrieval's first"][f] or 0, color="k", ls="--", lw=0.8)
+        lo = min(values) - 0.05
+        ax.set_xlim(max(0.0, lo), 1.0)
+        ax.set_title(title, fontsize=9)
+        for i, v in enumerate(values):
+            ax.text(v, i, f" {v:.3f}", va="center", fontsize=6.5)
+    axes[0].set_yticks(range(len(names)), [n.replace(" (5-fold CV)", "") for n in names], fontsize=7)
+    axes[0].invert_yaxis()
+    fig.suptitle("choices among retrieval's 8 transfers on v2 val (hand-equal means; choosers cross-validated over "
+                 "objects; red: kept; dashed: retrieval's first)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

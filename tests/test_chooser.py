@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from agents.base import make_agent
-from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, read_request,
-                            save_chooser)
+from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, length_groups,
+                            read_request, save_chooser)
 from agents.evaluate import append_record
 from agents.train_chooser import CD_WEIGHTS, choices, main as train_chooser, pick, tensors, train, utility
 from mg_env.cli import UsageError
@@ -53,6 +53,12 @@ def test_the_target_is_held_plus_the_intention_that_the_request_names():
         candidate_features([0.0], [0.0], {}, features_of("minilm"))
     with pytest.raises(ValueError, match="unknown features"):
         Chooser(("log_odds", "gpt_part"))
+
+
+def test_texts_run_in_at_most_two_batches_of_like_length():
+    assert length_groups([20, 1, 21, 2]) == [[1, 3], [0, 2]]  # 4 x 21 cells padded in one batch, 2 x 2 + 2 x 21 in two
+    assert length_groups([5, 6, 5]) == [[0, 2], [1]] and length_groups([5, 5, 5]) == [[0, 1, 2]]  # no cell saved: one
+    assert length_groups([7]) == [[0]]
 
 
 def test_the_rule_keeps_the_intention_and_cd_and_breaks_near_ties_by_what_is_read():
@@ -100,7 +106,7 @@ def test_the_llm_reader_shares_its_prompt_exactly_and_prefers_the_named_part():
     from agents.chooser import LLMReader
 
     reader = LLMReader()
-    texts = ["The thumb and index fingers touch the mug's handle.", "Four fingers grasp the body of the mug."]
+    texts = ["The thumb and index fingers touch the mug's handle.", "Four fingers grasp the body of the mug.", "handle"]
     ask = "Pick up the mug with the Allegro Hand, making sure the thumb and index fingers touch the mug's handle."
     shared = reader.log_prob(ask, texts)
     for t, lp in zip(texts, shared):  # each text run alone with its prompt, no cache: the same log-probability
@@ -111,6 +117,7 @@ def test_the_llm_reader_shares_its_prompt_exactly_and_prefers_the_named_part():
             logp = torch.log_softmax(reader.model(input_ids=torch.tensor([ids])).logits[0].float(), -1)
         alone = np.mean([float(logp[i - 1, ids[i]]) for i in range(len(prompt), len(ids))])
         assert lp == pytest.approx(alone, abs=1e-3)
+    assert len(length_groups([len(reader.tok.encode(t)) for t in texts])) == 2  # the part name runs in a batch of its own
     assert shared[0] > shared[1]
     assert (reader.match(ask, ["", ""]) == 0).all()  # no text, no match
 
