@@ -78,12 +78,18 @@ def time_decoders(model: GraspLLM, n: int) -> dict:
     return out
 
 
+def relative(path: str) -> str:
+    """A path inside the checkout as seen from its root (no machine paths in the figures file)."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
+
+
 def time_chosen(checkpoint: str, n: int) -> dict:
     """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (its reader included)."""
     from agents.base import make_agent
 
     agent = make_agent("chosen", checkpoint=checkpoint)
-    return {"checkpoint": str(Path(checkpoint).relative_to(ROOT) if Path(checkpoint).is_relative_to(ROOT) else checkpoint),
+    return {"checkpoint": relative(checkpoint),
             "reader": agent.config["reader"], **time_agent(agent, observations(n))}
 
 
@@ -127,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     c0 = time.process_time()
     if (Path(args.checkpoint) / "config.json").exists():
-        model, source = GraspLLM.load(args.checkpoint), args.checkpoint
+        model, source = GraspLLM.load(args.checkpoint), relative(args.checkpoint)
     else:
         bounds = json.loads((ROOT / "docs/datasets/multigraspset_v0/bounds.json").read_text())
         cfg = get_config("cpu")
