@@ -46,7 +46,8 @@ SEED = 0  # torch init of every fit (same for every reader and fold) and the fol
 # what was asked (v2 val: ~6 of 8 do) towards the one nearest the annotated grasp, and rarely outvotes more
 CD_WEIGHTS = (0.0, 0.1)
 # two cross-validated Suc. within 0.005 (9 of 1,727 requests; a fold's refit moves ~0.003) are a tie: the choice
-# reading fewer texts wins (cheaper per grasp: the LLM's texts cost ~0.4 s CPU each), then the smaller CD weight
+# reading fewer texts wins (cheaper per grasp: the LLM reads its 3 source texts in ~0.9 s CPU a request), then the
+# smaller CD weight
 SUC_TIE = 0.005
 
 
@@ -97,8 +98,9 @@ def utility(r: dict, cd_weight: float = 0.0) -> np.ndarray:
     return u
 
 
-def tensors(records: list[dict], reader: str, cd_weight: float = 0.0) -> dict[str, torch.Tensor]:
-    """Candidate features and listwise targets (uniform over the candidates of highest utility) of records."""
+def tensors(records: list[dict], reader: str, cd_weight: float = 0.0) -> dict:
+    """Candidate features x, listwise targets (uniform over the candidates of highest utility) and the feature names
+    of records."""
     feats = features_of(reader)
     x = np.stack([candidate_features(r["logit"], r["d_text"], r, feats) for r in records])
     u = np.stack([utility(r, cd_weight) for r in records])
@@ -107,7 +109,7 @@ def tensors(records: list[dict], reader: str, cd_weight: float = 0.0) -> dict[st
             "features": feats}
 
 
-def train(data: dict[str, torch.Tensor]) -> Chooser:
+def train(data: dict) -> Chooser:
     torch.manual_seed(SEED)
     model = Chooser(data["features"])
     flat = data["x"].reshape(-1, data["x"].shape[-1])
@@ -123,7 +125,7 @@ def train(data: dict[str, torch.Tensor]) -> Chooser:
     return model.eval()
 
 
-def choices(model: Chooser, data: dict[str, torch.Tensor]) -> list[int]:
+def choices(model: Chooser, data: dict) -> list[int]:
     with torch.no_grad():
         return model(data["x"]).argmax(-1).tolist()
 
