@@ -19,7 +19,6 @@ of every candidate of val requests, and the reader chosen by cross-validation ov
 """
 from __future__ import annotations
 
-import copy
 import json
 import warnings
 from pathlib import Path
@@ -48,14 +47,38 @@ TEXT_DIM = 384  # MiniLM (agents.common.TextEmbedder) embedding width
 LOG_ODDS_CLIP = 10.0  # the ranker's log-odds beyond +-10 (odds 22,000:1) say nothing more
 
 
-def length_groups(lengths: list[int]) -> list[list[int]]:
-    """Indices of `lengths` in at most two batches, split where the padded cells (batch size x its longest) are
-    fewest: the texts of one request run 1-30 tokens, so one batch pads ~40 % of its cells."""
-    order = sorted(range(len(lengths)), key=lambda i: lengths[i])
-    n, sizes = len(order), [lengths[i] for i in order]
-    cost = lambda k: k * sizes[k - 1] + (n - k) * (sizes[-1] if k < n else 0)  # noqa: E731 - first k, then the rest
-    k = min(range(1, n + 1), key=lambda k: (cost(k), -k))
-    return [order[:k], order[k:]] if k < n else [order]
+def prefix_tree(answers: list[list[int]]) -> tuple[list[int], list[int], list[list[int]]]:
+    """The token sequences `answers` as one tree of shared prefixes: (each node's token, its parent node or -1, each
+    answer's path of nodes). The texts of one request share long prefixes ("The thumb, index and ..."), so the tree
+    has ~20 % fewer tokens than the texts and no padding; each node is run once, seeing only its ancestors."""
+    node_of: dict[tuple[int, ...], int] = {}
+    tokens, parent, paths = [], [], []
+    for a in answers:
+        path = []
+        for k in range(len(a)):
+            key = tuple(a[:k + 1])
+            if key not in node_of:
+                node_of[key] = len(tokens)
+                tokens.append(a[k])
+                parent.append(path[-1] if path else -1)
+            path.append(node_of[key])
+        paths.append(path)
+    return tokens, parent, paths
+
+
+def tree_mask(parent: list[int], prompt_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the additive attention mask (1, 1, n, prompt_len + n), the position ids (1, n)) of the tree's n nodes after a
+    cached prompt: a node sees the whole prompt and its ancestors (itself included), at the position its text puts it."""
+    n = len(parent)
+    allowed = torch.zeros(n, prompt_len + n, dtype=torch.bool)
+    allowed[:, :prompt_len] = True
+    depth = [0] * n
+    for i, j in enumerate(parent):  # a parent comes before its children
+        allowed[i, prompt_len:] = allowed[j, prompt_len:] if j >= 0 else False
+        allowed[i, prompt_len + i] = True
+        depth[i] = depth[j] + 1 if j >= 0 else 0
+    mask = torch.zeros(1, 1, n, prompt_len + n).masked_fill(~allowed, torch.finfo(torch.float32).min)
+    return mask, torch.tensor([[prompt_len + d for d in depth]])
 
 
 def features_of(reader: str) -> tuple[str, ...]:
@@ -122,33 +145,26 @@ class LLMReader:
 
     @torch.no_grad()
     def log_prob(self, instruction: str, texts: list[str]) -> np.ndarray:
-        """Mean per-token log-probability of each text as the answer: the prompt run once, its key/value cache shared
-        by the texts, which run as batches of like length (`length_groups`), and the vocabulary head applied only
-        where a text's next token is scored (not to the padding)."""
+        """Mean per-token log-probability of each text as the answer: the prompt run once and cached, then every text
+        in one pass as a tree of shared prefixes (`prefix_tree`, `tree_mask`), the vocabulary head applied once per
+        node that a text goes on from. Equal to each text run alone (to ~1e-5) at ~60 % of the batched texts' cost."""
         prompt = self.tok.encode(f"<|im_start|>user\n{instruction}\n{QUESTION}<|im_end|>\n<|im_start|>assistant\n")
         out = self.model.model(input_ids=torch.tensor([prompt]), use_cache=True)
-        cache = out.past_key_values
         last = torch.log_softmax(self.model.lm_head(out.last_hidden_state[0, -1]).float(), -1)
         answers = [self.tok.encode(t) for t in texts]
+        tokens, parent, paths = prefix_tree(answers)
+        mask, positions = tree_mask(parent, len(prompt))
+        with warnings.catch_warnings():  # transformers renames `past_key_values` (FutureWarning on every call)
+            warnings.simplefilter("ignore", FutureWarning)
+            hidden = self.model.model(input_ids=torch.tensor([tokens]), position_ids=positions, attention_mask=mask,
+                                      past_key_values=out.past_key_values).last_hidden_state[0]
+        inner = sorted({q for path in paths for q in path[:-1]})  # the nodes whose next token some text scores
+        head = torch.log_softmax(self.model.lm_head(hidden[inner]).float(), -1) if inner else None
+        row = {q: r for r, q in enumerate(inner)}
         res = np.zeros(len(texts))
-        for group in length_groups([len(a) for a in answers]):
-            width = max(len(answers[i]) for i in group)
-            ids = torch.zeros(len(group), width, dtype=torch.long)
-            mask = torch.zeros(len(group), len(prompt) + width, dtype=torch.long)
-            mask[:, :len(prompt)] = 1
-            for row, i in enumerate(group):
-                ids[row, :len(answers[i])] = torch.tensor(answers[i])
-                mask[row, len(prompt):len(prompt) + len(answers[i])] = 1
-            shared = copy.deepcopy(cache)
-            shared.batch_repeat_interleave(len(group))
-            with warnings.catch_warnings():  # transformers renames `past_key_values` (FutureWarning on every call)
-                warnings.simplefilter("ignore", FutureWarning)
-                hidden = self.model.model(input_ids=ids, attention_mask=mask, past_key_values=shared).last_hidden_state
-            for row, i in enumerate(group):  # the first answer token from the prompt's last state, the rest from the answer's
-                a = answers[i]
-                lp = torch.log_softmax(self.model.lm_head(hidden[row, :len(a) - 1]).float(), -1)
-                rest = lp[torch.arange(len(a) - 1), torch.tensor(a[1:], dtype=torch.long)]
-                res[i] = float((last[a[0]] + rest.sum()) / len(a))
+        for i, (a, path) in enumerate(zip(answers, paths)):  # the first token from the prompt's last state
+            rest = sum(float(head[row[path[k - 1]], a[k]]) for k in range(1, len(a)))
+            res[i] = (float(last[a[0]]) + rest) / len(a)
         return res
 
     def match(self, instruction: str, texts: list[str]) -> np.ndarray:

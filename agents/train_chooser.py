@@ -3,6 +3,8 @@
     python -m agents.tune_ranked --command label --out outputs/tune_ranked                     # the labels (physics)
     python -m agents.train_chooser --command features --labels outputs/tune_ranked [--shard 0/2]
     python -m agents.train_chooser --command fit --labels outputs/tune_ranked --out outputs/chooser_v1
+    # fitted on train requests, chosen on val (val held out): labels and features with --split train into their own folder
+    python -m agents.train_chooser --command fit --labels outputs/tune_ranked_train --val-labels outputs/tune_ranked --out ...
 
 One file, arguments at the top (CleanRL style).
 - `features`: for every sample that `agents.tune_ranked --command label` judged (its val split, the evaluation's
@@ -15,7 +17,10 @@ One file, arguments at the top (CleanRL style).
   retrieval's first candidate and `ranked`'s picks (order weight 0 and its default). Kept (`pick`): the highest
   cross-validated Suc. among those whose part hit, finger IoU and CD are at least as good as retrieval's first
   candidate's, a near tie (SUC_TIE) going to the one reading fewer texts; it is trained again on all the labelled
-  samples and written to OUT (config.json with the cross-validated figures, model.pt). The test split is never read.
+  samples and written to OUT (config.json with the cross-validated figures, model.pt). With `--val-labels`, each
+  (reader, CD weight) is fitted on --labels (train requests: `--split train`, each request's candidates from other
+  objects) and all figures, the rule's included, are the val requests' of --val-labels, which no fit sees; the kept
+  chooser is the one fitted on train. The test split is never read.
 Training target (listwise): a softmax over the request's candidates against the uniform distribution over those
 of highest utility = held + touched the named part (mid-level requests) + finger IoU (high-level requests)
 - CD weight x CD.
@@ -58,6 +63,8 @@ class Args:
     dataset: str = arg("multigraspset_v2", "the labels' dataset (its val split; retrieval indexes its train split)")
     ranker: str = arg("agents/checkpoints/ranker_v4", "the ranker whose log-odds the labels hold (recorded in OUT)")
     out: str = arg("outputs/chooser_v1", "fit: the chooser checkpoint folder")
+    val_labels: str = arg(None, "fit: labels of val requests to choose on; then --labels (of train requests, "
+                          "`--split train`) only fit, and val stays held out (default: cross-validate over --labels)")
     shard: str = arg("0/1", "features: i/n takes every n-th sample from the i-th")
     split: str = arg("val", "features: the labels' split", choices=("val", "train"))
     limit: int = arg(None, "features: the labels' --limit", type=int_at_least(1))
@@ -148,44 +155,58 @@ def cross_validate(records: list[dict], reader: str, cd_weight: float) -> list[i
     return out.tolist()
 
 
-def fit(a: Args) -> None:
-    labels = Path(a.labels)
+def labelled_records(labels: Path) -> list[dict]:
+    """The labelled samples of a labels folder with their features (agents.tune_ranked label + `features`)."""
     records = read_labels(labels, LABEL)
     feats = {r["id"]: r for r in read_shards(labels, "chooser_features")}
     missing = [r["id"] for r in records if r["id"] not in feats]
     if missing:
         raise UsageError(f"{labels}: {len(missing)} labelled samples have no features (e.g. {missing[0]}); "
                          "run `python -m agents.train_chooser --command features` to the end")
-    records = [{**r, **feats[r["id"]]} for r in records]
-    first = figures(records, float("inf"))["mean"]  # weight inf: always the base's first candidate
+    return [{**r, **feats[r["id"]]} for r in records]
+
+
+def fit(a: Args) -> None:
+    labels = Path(a.labels)
+    records = labelled_records(labels)
+    # without --val-labels: cross-validated over the labels' objects, then refitted on all of them; with it: fitted on
+    # --labels (train requests) and every figure, the choice included, measured on the held-out val requests
+    held = labelled_records(Path(a.val_labels)) if a.val_labels else records
+    how = "fitted on train" if a.val_labels else f"{FOLDS}-fold CV"
+    first = figures(held, float("inf"))["mean"]  # weight inf: always the base's first candidate
     rows = {"retrieval's first": first,
-            "ranked, order weight 0": figures(records, 0.0)["mean"],
-            f"ranked, order weight {ORDER_WEIGHT}": figures(records, ORDER_WEIGHT)["mean"],
-            "best of the candidates (utility)": figures_of(records, [int(np.argmax(utility(r))) for r in records])["mean"]}
+            "ranked, order weight 0": figures(held, 0.0)["mean"],
+            f"ranked, order weight {ORDER_WEIGHT}": figures(held, ORDER_WEIGHT)["mean"],
+            "best of the candidates (utility)": figures_of(held, [int(np.argmax(utility(r))) for r in held])["mean"]}
     t0 = time.process_time()
-    cv = {}
+    cv, fitted = {}, {}
     for reader in READERS:
         for w in CD_WEIGHTS:
-            name = f"chooser, reader {reader}, CD weight {w} ({FOLDS}-fold CV)"
-            rows[name] = cv[reader, w] = figures_of(records, cross_validate(records, reader, w))["mean"]
+            if a.val_labels:
+                fitted[reader, w] = train(tensors(records, reader, w))
+                picked = choices(fitted[reader, w], tensors(held, reader, w))
+            else:
+                picked = cross_validate(records, reader, w)
+            rows[f"chooser, reader {reader}, CD weight {w} ({how})"] = cv[reader, w] = figures_of(held, picked)["mean"]
     for name, m in rows.items():
         print(f"{name:<58} {line(m)}")
     kept = pick(cv, first)
     if kept is None:
-        print("no chooser keeps retrieval's part hit, finger IoU and CD under cross-validation: nothing written")
+        print(f"no chooser keeps retrieval's part hit, finger IoU and CD ({how}): nothing written")
         return
     reader, cd_weight = kept
-    model = train(tensors(records, reader, cd_weight))
+    model = fitted[kept] if a.val_labels else train(tensors(records, reader, cd_weight))
     config = {"reader": reader, "features": list(model.features), "cd_weight": cd_weight, "ranker": a.ranker,
               "dataset": a.dataset, "n_candidates": N_CANDIDATES,
               "weights": model.weights(), "samples": len(records), "objects": len({r["object"] for r in records}),
-              "labels": str(labels), "recipe": {"folds": FOLDS, "epochs": EPOCHS, "lr": LR, "seed": SEED},
+              "labels": str(labels), "val_labels": a.val_labels, "val_samples": len(held),
+              "recipe": {"folds": None if a.val_labels else FOLDS, "epochs": EPOCHS, "lr": LR, "seed": SEED},
               "final_loss": model.final_loss, "cpu_s": round(time.process_time() - t0, 1), "val_figures": rows,
-              "rule": f"highest cross-validated Suc. among the (reader, CD weight) whose part hit, finger IoU and CD "
+              "rule": f"highest val Suc. ({how}) among the (reader, CD weight) whose part hit, finger IoU and CD "
               f"are at least as good as retrieval's first candidate's; Suc. within {SUC_TIE} tie: fewer texts read, "
               "then the smaller CD weight", "args": asdict(a)}
     save_chooser(model, make_folder(a.out), config)
-    plot(rows, Path(a.out) / "val_figures.png", f"chooser, reader {reader}, CD weight {cd_weight} ({FOLDS}-fold CV)")
+    plot(rows, Path(a.out) / "val_figures.png", f"chooser, reader {reader}, CD weight {cd_weight} ({how})", how)
     print(f"chosen: reader {reader}, CD weight {cd_weight}; weights {model.weights()}; {a.out}")
 
 
@@ -200,7 +221,7 @@ def pick(cv: dict[tuple[str, float], dict], first: dict) -> tuple[str, float] | 
     return min((k for k in ok if cv[k]["success"] >= best - SUC_TIE), key=lambda k: (len(READERS[k[0]]), k[1]))
 
 
-def plot(rows: dict[str, dict], path: Path, kept: str | None = None) -> None:
+def plot(rows: dict[str, dict], path: Path, kept: str | None = None, how: str = f"{FOLDS}-fold CV") -> None:
     """One panel per figure (Suc., part hit, finger IoU), a horizontal bar per choice; retrieval's first as a dashed
     line, the kept choice in a colour of its own."""
     import matplotlib
@@ -213,7 +234,7 @@ def plot(rows: dict[str, dict], path: Path, kept: str | None = None) -> None:
     fig, axes = plt.subplots(1, len(figs), figsize=(11, 0.32 * len(names) + 1.2), sharey=True)
     for ax, (f, title) in zip(axes, figs):
         values = [rows[n][f] or 0 for n in names]
-        colours = ["tab:red" if n == kept else "tab:gray" if "CV" not in n else "tab:blue" for n in names]
+        colours = ["tab:red" if n == kept else "tab:blue" if n.startswith("chooser") else "tab:gray" for n in names]
         ax.barh(range(len(names)), values, color=colours)
         ax.axvline(rows["retrieval's first"][f] or 0, color="k", ls="--", lw=0.8)
         lo = min(values) - 0.05
@@ -221,10 +242,10 @@ def plot(rows: dict[str, dict], path: Path, kept: str | None = None) -> None:
         ax.set_title(title, fontsize=9)
         for i, v in enumerate(values):
             ax.text(v, i, f" {v:.3f}", va="center", fontsize=6.5)
-    axes[0].set_yticks(range(len(names)), [n.replace(" (5-fold CV)", "") for n in names], fontsize=7)
+    axes[0].set_yticks(range(len(names)), [n.replace(f" ({how})", "") for n in names], fontsize=7)
     axes[0].invert_yaxis()
-    fig.suptitle("choices among retrieval's 8 transfers on v2 val (hand-equal means; choosers cross-validated over "
-                 "objects; red: kept; dashed: retrieval's first)", fontsize=9)
+    fig.suptitle(f"choices among retrieval's 8 transfers on v2 val (hand-equal means; choosers {how}; "
+                 "red: kept; dashed: retrieval's first)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

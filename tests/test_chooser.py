@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from agents.base import make_agent
-from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, length_groups,
-                            read_request, save_chooser)
+from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, prefix_tree,
+                            read_request, save_chooser, tree_mask)
 from agents.evaluate import append_record
 from agents.train_chooser import CD_WEIGHTS, choices, main as train_chooser, pick, tensors, train, utility
 from mg_env.cli import UsageError
@@ -55,10 +55,16 @@ def test_the_target_is_held_plus_the_intention_that_the_request_names():
         Chooser(("log_odds", "gpt_part"))
 
 
-def test_texts_run_in_at_most_two_batches_of_like_length():
-    assert length_groups([20, 1, 21, 2]) == [[1, 3], [0, 2]]  # 4 x 21 cells padded in one batch, 2 x 2 + 2 x 21 in two
-    assert length_groups([5, 6, 5]) == [[0, 2], [1]] and length_groups([5, 5, 5]) == [[0, 1, 2]]  # no cell saved: one
-    assert length_groups([7]) == [[0]]
+def test_texts_run_as_one_tree_of_shared_prefixes_each_node_seeing_only_its_ancestors():
+    tokens, parent, paths = prefix_tree([[5, 6, 7], [5, 6, 8], [5], [9, 6]])
+    assert tokens == [5, 6, 7, 8, 9, 6] and parent == [-1, 0, 1, 1, -1, 4]  # 6 nodes for 9 tokens; [5] is a node of [5, 6, 7]
+    assert paths == [[0, 1, 2], [0, 1, 3], [0], [4, 5]]
+    mask, positions = tree_mask(parent, prompt_len=2)
+    seen = (mask[0, 0] == 0).int()
+    assert seen[:, :2].all()  # every node sees the prompt
+    assert seen[3, 2:].tolist() == [1, 1, 0, 1, 0, 0]  # 8 sees 5, 6 and itself, not its sibling 7 nor the other text
+    assert seen[5, 2:].tolist() == [0, 0, 0, 0, 1, 1]
+    assert positions.tolist() == [[2, 3, 4, 4, 2, 3]]  # each token at the place its own text puts it
 
 
 def test_the_rule_keeps_the_intention_and_cd_and_breaks_near_ties_by_what_is_read():
@@ -106,7 +112,8 @@ def test_the_llm_reader_shares_its_prompt_exactly_and_prefers_the_named_part():
     from agents.chooser import LLMReader
 
     reader = LLMReader()
-    texts = ["The thumb and index fingers touch the mug's handle.", "Four fingers grasp the body of the mug.", "handle"]
+    texts = ["The thumb and index fingers touch the mug's handle.", "Four fingers grasp the body of the mug.", "handle",
+             "The thumb and index fingers touch the mug's body.", "The thumb"]  # shared prefixes; one text a prefix of another
     ask = "Pick up the mug with the Allegro Hand, making sure the thumb and index fingers touch the mug's handle."
     shared = reader.log_prob(ask, texts)
     for t, lp in zip(texts, shared):  # each text run alone with its prompt, no cache: the same log-probability
@@ -116,10 +123,28 @@ def test_the_llm_reader_shares_its_prompt_exactly_and_prefers_the_named_part():
         with torch.no_grad():
             logp = torch.log_softmax(reader.model(input_ids=torch.tensor([ids])).logits[0].float(), -1)
         alone = np.mean([float(logp[i - 1, ids[i]]) for i in range(len(prompt), len(ids))])
-        assert lp == pytest.approx(alone, abs=1e-3)
-    assert len(length_groups([len(reader.tok.encode(t)) for t in texts])) == 2  # the part name runs in a batch of its own
+        assert lp == pytest.approx(alone, abs=1e-4)
+    assert len(prefix_tree([reader.tok.encode(t) for t in texts])[0]) < sum(len(reader.tok.encode(t)) for t in texts)
     assert shared[0] > shared[1]
     assert (reader.match(ask, ["", ""]) == 0).all()  # no text, no match
+
+
+def write_labels(folder: Path, ids: list[str], n: int, seed: int) -> None:
+    """n hand-made labelled requests with features on the grasp ids `ids`: the candidate of highest log-odds holds,
+    and no other, nearest the request's grasp: the log-odds feature says which."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(exist_ok=True)
+    for k in range(n):
+        logit = rng.normal(size=len(ids))
+        mid = k % 2 == 0
+        rec = {"id": f"r{k}", "hand": "allegro", "level": "mid" if mid else "high", "logit": logit.tolist(),
+               "success": (logit == logit.max()).tolist(), "on_part": [True if mid else None] * len(ids),
+               "finger_jaccard": [None if mid else 1.0] * len(ids),
+               "cd_cm": np.where(logit == logit.max(), 3.0, rng.uniform(4, 6, len(ids))).tolist(), "pen_cm": [0.0] * len(ids)}
+        append_record(folder / "labels.0.jsonl", rec)
+        append_record(folder / "chooser_features.0.jsonl", {
+            "id": f"r{k}", "object": f"obj{k % 10}", "grasp_ids": [ids[i] for i in rng.permutation(len(ids))],
+            "d_text": [0.1] * len(ids), **{f: rng.normal(size=len(ids)).tolist() for f in MATCHES}})
 
 
 def test_fit_cross_validates_every_reader_and_writes_the_checkpoint(tmp_path):
@@ -128,19 +153,7 @@ def test_fit_cross_validates_every_reader_and_writes_the_checkpoint(tmp_path):
 
     ids = [g.grasp_id for g in load_dataset(FIXTURE).grasps if g.hand == "allegro"]
     assert all(SourceAnnotations(str(FIXTURE)).of(ids))
-    rng = np.random.default_rng(0)
-    for k in range(60):  # the candidate of highest log-odds holds, and no other, nearest the request's grasp: the
-        # log-odds feature says which
-        logit = rng.normal(size=len(ids))
-        mid = k % 2 == 0
-        rec = {"id": f"r{k}", "hand": "allegro", "level": "mid" if mid else "high", "logit": logit.tolist(),
-               "success": (logit == logit.max()).tolist(), "on_part": [True if mid else None] * len(ids),
-               "finger_jaccard": [None if mid else 1.0] * len(ids),
-               "cd_cm": np.where(logit == logit.max(), 3.0, rng.uniform(4, 6, len(ids))).tolist(), "pen_cm": [0.0] * len(ids)}
-        append_record(tmp_path / "labels.0.jsonl", rec)
-        append_record(tmp_path / "chooser_features.0.jsonl", {
-            "id": f"r{k}", "object": f"obj{k % 10}", "grasp_ids": [ids[i] for i in rng.permutation(len(ids))],
-            "d_text": [0.1] * len(ids), **{f: rng.normal(size=len(ids)).tolist() for f in MATCHES}})
+    write_labels(tmp_path, ids, 60, seed=0)
     out = tmp_path / "chooser"
     args = ["--command", "fit", "--labels", str(tmp_path), "--dataset", str(FIXTURE), "--out", str(out)]
     assert train_chooser(args) == 0
@@ -156,3 +169,24 @@ def test_fit_cross_validates_every_reader_and_writes_the_checkpoint(tmp_path):
     (tmp_path / "chooser_features.0.jsonl").write_text("")
     with pytest.raises(UsageError, match="have no features"):
         train_chooser(args)
+
+
+def test_fit_on_train_requests_is_chosen_on_val_requests_that_no_fit_sees(tmp_path):
+    from mg_env.datasets import load_dataset
+
+    ids = [g.grasp_id for g in load_dataset(FIXTURE).grasps if g.hand == "allegro"]
+    write_labels(tmp_path / "train", ids, 60, seed=0)
+    write_labels(tmp_path / "val", ids, 30, seed=1)
+    out = tmp_path / "chooser"
+    assert train_chooser(["--command", "fit", "--labels", str(tmp_path / "train"), "--val-labels", str(tmp_path / "val"),
+                          "--dataset", str(FIXTURE), "--out", str(out)]) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["samples"] == 60 and cfg["val_samples"] == 30 and cfg["recipe"]["folds"] is None
+    figs = cfg["val_figures"]
+    held = {(r, w): figs[f"chooser, reader {r}, CD weight {w} (fitted on train)"]["success"] for r in READERS for w in CD_WEIGHTS}
+    assert held[cfg["reader"], cfg["cd_weight"]] > 0.9 > figs["retrieval's first"]["success"]  # val's own first
+    again = train(tensors(  # the kept weights are the train fit's: refitting on train gives them again
+        [json.loads(x) | json.loads(y) for x, y in zip(
+        (tmp_path / "train/labels.0.jsonl").read_text().splitlines(),
+        (tmp_path / "train/chooser_features.0.jsonl").read_text().splitlines())], cfg["reader"], cfg["cd_weight"]))
+    assert again.weights() == pytest.approx(cfg["weights"], rel=1e-4)
