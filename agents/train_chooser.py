@@ -51,7 +51,7 @@ SEED = 0  # torch init of every fit (same for every reader and fold) and the fol
 # what was asked (v2 val: ~6 of 8 do) towards the one nearest the annotated grasp, and rarely outvotes more
 CD_WEIGHTS = (0.0, 0.1)
 # two cross-validated Suc. within 0.005 (9 of 1,727 requests; a fold's refit moves ~0.003) are a tie: the choice
-# reading fewer texts wins (cheaper per grasp: the LLM reads its 3 source texts in ~0.9 s CPU a request), then the
+# reading fewer texts wins (cheaper per grasp: the LLM reads its 3 source texts in ~0.5-0.9 s CPU a request), then the
 # smaller CD weight
 SUC_TIE = 0.005
 
