@@ -34,7 +34,7 @@ DEFAULT_CHECKPOINTS: dict[str, str] = {
     "diffusion": "diffusion_v1",        # the diffusion baseline (SceneDiffuser-style) trained on v1
     "refined": "refiner_v3",            # the PPO refiner for a v0h-retrieval base (+11.9 points there)
     "ranked": "ranker_v4",              # the hold classifier over retrieval's transfers, labels with a margin; chosen on v3 val
-    "chosen": "chooser_v2",             # retrieval's transfers, picked by a chooser that reads the instruction (agents.chooser)
+    "chosen": "chooser_v3",             # retrieval's transfers, picked by a chooser that reads the instruction (agents.chooser)
 }
 # Where each built-in agent lives, imported on first use so that `make_agent` stays cheap.
 BUILTIN_MODULES: dict[str, str] = {

@@ -1,6 +1,6 @@
 """`chosen`: retrieval's transfers, the one a learned chooser that reads the instruction picks.
 
-    agent = make_agent("chosen")      # default checkpoint agents/checkpoints/chooser_v1 (agents.train_chooser)
+    agent = make_agent("chosen")      # default checkpoint agents/checkpoints/chooser_v3 (agents.train_chooser)
 
 Why: the `ranked` agent's hold classifier reads the cloud, never the instruction, so the transfers it prefers
 hold more often but touch the named part and fingers less often than retrieval's first (docs/results.md).
@@ -15,7 +15,8 @@ Suc. 0.997, part hit 0.978, finger IoU 0.854 for the best of the 8, against 0.90
   (SmolLM2, the Multi-GraspLLM's base model, zero-shot: the log-probability of each text as its answer to the
   request); a chooser reads with none, one or both (`READERS`).
 The highest score is returned (the base's order breaks ties). The weights are fitted listwise on physics verdicts
-of every candidate of val requests, and the reader chosen by cross-validation over val objects (agents.train_chooser).
+of every candidate of train requests (each from other objects), and the reader chosen on val requests
+(agents.train_chooser; chooser_v1 and chooser_v2 were fitted on val, the reader chosen by cross-validation).
 """
 from __future__ import annotations
 

@@ -84,10 +84,11 @@ def relative(path: str) -> str:
     return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(path)
 
 
-def time_chosen(checkpoint: str, n: int) -> dict:
-    """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (its reader included)."""
-    from agents.base import make_agent
+def time_chosen(checkpoint: str | None, n: int) -> dict:
+    """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (None: the default; its reader included)."""
+    from agents.base import default_checkpoint, make_agent
 
+    checkpoint = checkpoint or str(default_checkpoint("chosen"))
     agent = make_agent("chosen", checkpoint=checkpoint)
     return {"checkpoint": relative(checkpoint),
             "reader": agent.config["reader"], **time_agent(agent, observations(n))}
@@ -125,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = Parser(description=__doc__)
     ap.add_argument("--checkpoint", default=str(ROOT / "agents/checkpoints/graspllm_cpu_mix_v1"),
                     help="the model timed (without one: the untrained cpu recipe)")
-    ap.add_argument("--chooser", default=str(ROOT / "agents/checkpoints/chooser_v2"), help="the `chosen` agent's checkpoint")
+    ap.add_argument("--chooser", default=None, help="the `chosen` agent's checkpoint (default: its default checkpoint)")
     ap.add_argument("--n", type=int_at_least(1), default=5, help="objects (x 3 hands) per decoder")
     ap.add_argument("--threads", type=int_at_least(1), default=1, help="torch threads")
     ap.add_argument("--out", default=str(ROOT / "bench/results/graspllm.json"), help="figures file (JSON)")
