@@ -67,9 +67,10 @@ def prefix_tree(answers: list[list[int]]) -> tuple[list[int], list[int], list[li
     return tokens, parent, paths
 
 
-def tree_mask(parent: list[int], prompt_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+def tree_mask(parent: list[int], prompt_len: int, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """(the additive attention mask (1, 1, n, prompt_len + n), the position ids (1, n)) of the tree's n nodes after a
-    cached prompt: a node sees the whole prompt and its ancestors (itself included), at the position its text puts it."""
+    cached prompt: a node sees the whole prompt and its ancestors (itself included), at the position its text puts it.
+    `dtype`: the model's (an additive mask is added to its attention scores)."""
     n = len(parent)
     allowed = torch.zeros(n, prompt_len + n, dtype=torch.bool)
     allowed[:, :prompt_len] = True
@@ -78,7 +79,7 @@ def tree_mask(parent: list[int], prompt_len: int) -> tuple[torch.Tensor, torch.T
         allowed[i, prompt_len:] = allowed[j, prompt_len:] if j >= 0 else False
         allowed[i, prompt_len + i] = True
         depth[i] = depth[j] + 1 if j >= 0 else 0
-    mask = torch.zeros(1, 1, n, prompt_len + n).masked_fill(~allowed, torch.finfo(torch.float32).min)
+    mask = torch.zeros(1, 1, n, prompt_len + n, dtype=dtype).masked_fill(~allowed, torch.finfo(dtype).min)
     return mask, torch.tensor([[prompt_len + d for d in depth]])
 
 
@@ -154,7 +155,7 @@ class LLMReader:
         last = torch.log_softmax(self.model.lm_head(out.last_hidden_state[0, -1]).float(), -1)
         answers = [self.tok.encode(t) for t in texts]
         tokens, parent, paths = prefix_tree(answers)
-        mask, positions = tree_mask(parent, len(prompt))
+        mask, positions = tree_mask(parent, len(prompt), self.model.dtype)
         with warnings.catch_warnings():  # transformers renames `past_key_values` (FutureWarning on every call)
             warnings.simplefilter("ignore", FutureWarning)
             hidden = self.model.model(input_ids=torch.tensor([tokens]), position_ids=positions, attention_mask=mask,
