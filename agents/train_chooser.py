@@ -173,6 +173,7 @@ def fit(a: Args) -> None:
     # --labels (train requests) and every figure, the choice included, measured on the held-out val requests
     held = labelled_records(Path(a.val_labels)) if a.val_labels else records
     how = "fitted on train" if a.val_labels else f"{FOLDS}-fold CV"
+    name = lambda reader, w: f"chooser, reader {reader}, CD weight {w} ({how})"  # noqa: E731 - a row of the figures
     first = figures(held, float("inf"))["mean"]  # weight inf: always the base's first candidate
     rows = {"retrieval's first": first,
             "ranked, order weight 0": figures(held, 0.0)["mean"],
@@ -187,9 +188,9 @@ def fit(a: Args) -> None:
                 picked = choices(fitted[reader, w], tensors(held, reader, w))
             else:
                 picked = cross_validate(records, reader, w)
-            rows[f"chooser, reader {reader}, CD weight {w} ({how})"] = cv[reader, w] = figures_of(held, picked)["mean"]
-    for name, m in rows.items():
-        print(f"{name:<58} {line(m)}")
+            rows[name(reader, w)] = cv[reader, w] = figures_of(held, picked)["mean"]
+    for row, m in rows.items():
+        print(f"{row:<58} {line(m)}")
     kept = pick(cv, first)
     if kept is None:
         print(f"no chooser keeps retrieval's part hit, finger IoU and CD ({how}): nothing written")
@@ -206,7 +207,7 @@ def fit(a: Args) -> None:
               f"are at least as good as retrieval's first candidate's; Suc. within {SUC_TIE} tie: fewer texts read, "
               "then the smaller CD weight", "args": asdict(a)}
     save_chooser(model, make_folder(a.out), config)
-    plot(rows, Path(a.out) / "val_figures.png", f"chooser, reader {reader}, CD weight {cd_weight} ({how})", how)
+    plot(rows, Path(a.out) / "val_figures.png", name(reader, cd_weight), how)
     print(f"chosen: reader {reader}, CD weight {cd_weight}; weights {model.weights()}; {a.out}")
 
 

@@ -10,7 +10,7 @@ from agents.base import make_agent
 from agents.chooser import (MATCHES, READERS, Chooser, SourceAnnotations, candidate_features, features_of, prefix_tree,
                             read_request, save_chooser, tree_mask)
 from agents.evaluate import append_record
-from agents.train_chooser import CD_WEIGHTS, choices, main as train_chooser, pick, tensors, train, utility
+from agents.train_chooser import CD_WEIGHTS, choices, labelled_records, main as train_chooser, pick, tensors, train, utility
 from mg_env.cli import UsageError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "synth_dataset"
@@ -185,8 +185,6 @@ def test_fit_on_train_requests_is_chosen_on_val_requests_that_no_fit_sees(tmp_pa
     figs = cfg["val_figures"]
     held = {(r, w): figs[f"chooser, reader {r}, CD weight {w} (fitted on train)"]["success"] for r in READERS for w in CD_WEIGHTS}
     assert held[cfg["reader"], cfg["cd_weight"]] > 0.9 > figs["retrieval's first"]["success"]  # val's own first
-    again = train(tensors(  # the kept weights are the train fit's: refitting on train gives them again
-        [json.loads(x) | json.loads(y) for x, y in zip(
-        (tmp_path / "train/labels.0.jsonl").read_text().splitlines(),
-        (tmp_path / "train/chooser_features.0.jsonl").read_text().splitlines())], cfg["reader"], cfg["cd_weight"]))
+    # the kept weights are the train fit's: refitting on train gives them again
+    again = train(tensors(labelled_records(tmp_path / "train"), cfg["reader"], cfg["cd_weight"]))
     assert again.weights() == pytest.approx(cfg["weights"], rel=1e-4)
