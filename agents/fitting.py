@@ -159,7 +159,7 @@ class TorchHandVolume:
         self.mesh_slot = torch.zeros(len(geoms), dtype=torch.long, device=device)
         self.mesh_slot[meshes] = torch.arange(len(meshes), device=device)
         self.planes = [torch.as_tensor(_plane_subset(geoms[k].planes, MESH_PLANES), **kw) for k in meshes]
-        self.box = [torch.as_tensor(geoms[k].box, **kw) for k in meshes]
+        self.box = [torch.tensor(np.array(geoms[k].box), **kw) for k in meshes]  # copies: the cached boxes are read-only
 
     def near_pairs(self, poses: torch.Tensor, x: torch.Tensor, margin: float,
                    tree: cKDTree | None = None) -> tuple[torch.Tensor, ...]:

@@ -7,7 +7,7 @@ medians over objects x hands, of the agent alone and of `fitted` around it (8 ca
 several, ranked by the fit cost, the best fitted), for the default (CPU) recipe: SmolLM2-135M truncated to 8 layers + LoRA,
 64 point tokens; and of the `chosen` agent (`--chooser`: retrieval's 8 transfers, the hold classifier, the readers
 of the instruction, zero-shot SmolLM2 among them, and the chooser). Without a checkpoint the same architecture is built untrained (speed does not depend on
-the weights; bounds from docs/datasets/multigraspset_v0). Target: <= 1.5 s per grasp, fit included. Writes
+the weights; bounds from docs/datasets/multigraspset_v0); `chosen` also with its pick fitted (`fitted`). Target: <= 1.5 s per grasp, fit included. Writes
 bench/results/graspllm.json.
 """
 from __future__ import annotations
@@ -85,13 +85,15 @@ def relative(path: str) -> str:
 
 
 def time_chosen(checkpoint: str | None, n: int) -> dict:
-    """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (None: the default; its reader included)."""
+    """CPU seconds per grasp of `make_agent("chosen")` with `checkpoint` (None: the default; its reader included),
+    and of `fitted` around it (its one pick fitted on the cloud)."""
     from agents.base import default_checkpoint, make_agent
 
     checkpoint = checkpoint or str(default_checkpoint("chosen"))
     agent = make_agent("chosen", checkpoint=checkpoint)
-    return {"checkpoint": relative(checkpoint),
-            "reader": agent.config["reader"], **time_agent(agent, observations(n))}
+    obs = observations(n)
+    return {"checkpoint": relative(checkpoint), "reader": agent.config["reader"], **time_agent(agent, obs),
+            "fit": time_agent(make_agent("fitted", base=agent), obs)}
 
 
 def time_training(model: GraspLLM, steps: int = 4) -> dict:
